@@ -1,0 +1,1 @@
+"""anatomap pipeline: LiTS/MSD NIfTI volumes and segmentations in, scenarios out."""

@@ -1,0 +1,2 @@
+"""CLI subcommands. Each module exposes ``register(subparsers)``; heavy imports happen
+inside the command function so ``anatomap --help`` stays fast."""
