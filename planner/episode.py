@@ -1,0 +1,344 @@
+"""The episode loop (Algorithm 1 of the paper): sense, update the map, plan, execute.
+
+1. The probe starts at a vertex (given, or drawn from ``seed``) and senses there.
+2. Each iteration: update the Bayesian Hilbert map with the lattice points first seen
+   since the last update; evaluate EI on the query lattice and the vertex values
+   ``g``; the planner picks a goal and a path; the probe executes it, sensing every
+   ``step_mm`` along each edge and at each vertex, until ``replan_mm`` have been
+   travelled (or the path ends, for planners that do not replan).
+3. The episode stops when ``detection_target`` of the reachable tumor points have been
+   inside a sensed cone (checked at every sensing step, so the arc length is the one at
+   the crossing), or when the length or iteration budget runs out (``reached=False``).
+
+Everything is deterministic given the scenario, method, config, start vertex and seed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner.acquisition import expected_improvement, vertex_values
+from planner.config import EpisodeConfig
+from planner.errors import ConfigError
+from planner.methods import PlanContext, make_planner
+from planner.metrics import auprc
+from planner.scenario import Scenario
+from planner.world import World, build_world
+
+__all__ = [
+    "EpisodeCancelled",
+    "EpisodeResult",
+    "IterationRecord",
+    "IterationView",
+    "run_episode",
+    "start_vertex_for",
+]
+
+
+class EpisodeCancelled(Exception):
+    """Raised by :func:`run_episode` when ``should_cancel()`` returned True."""
+
+
+@dataclass
+class IterationRecord:
+    """One planning iteration. Lengths in mm, times in ms."""
+
+    iteration: int
+    arc_length_mm: float
+    detection_fraction: float
+    max_ei: float
+    goal_vertex: int
+    segment: list[int]
+    map_update_ms: float
+    ei_ms: float
+    vertex_values_ms: float
+    search_ms: float
+    sensing_ms: float
+    new_points: int
+
+
+@dataclass
+class IterationView:
+    """What ``on_iteration`` callbacks see after each iteration (arrays are read-only views)."""
+
+    record: IterationRecord
+    query_points_mm: NDArray[np.float64]
+    occupancy: NDArray[np.float64]
+    ei: NDArray[np.float64]
+    probe_position_mm: NDArray[np.float64]
+    probe_normal: NDArray[np.float64]
+    path_positions_mm: NDArray[np.float64]
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one episode (JSON-able via :meth:`to_dict`)."""
+
+    scenario_id: str
+    method: str
+    start_vertex: int
+    seed: int
+    reached: bool
+    stop_reason: str
+    arc_length_mm: float
+    total_length_mm: float
+    iterations: int
+    detection_fraction: float
+    reachable_fraction: float
+    auprc: float
+    positive_rate: float
+    path: list[int]
+    path_positions_mm: list[list[float]]
+    detection_curve: list[list[float]]
+    timings: dict[str, float]
+    records: list[IterationRecord] = field(default_factory=list)
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def start_vertex_for(scenario: Scenario, seed: int) -> int:
+    """The start vertex drawn uniformly from the workspace with ``seed``."""
+    rng = np.random.default_rng([int(seed), 0x57A27])
+    return int(rng.integers(scenario.workspace.n_vertices))
+
+
+class _Episode:
+    """Mutable state of one running episode."""
+
+    def __init__(self, world: World, config: EpisodeConfig, start: int) -> None:
+        self.world = world
+        self.config = config
+        self.map = world.new_map()
+        self.observed = np.zeros(len(world.query_points_mm), dtype=bool)
+        self.pending: list[NDArray[np.int64]] = []
+        self.detected = np.zeros(len(world.tumor_points_mm), dtype=bool)
+        self.current = start
+        self.length_mm = 0.0
+        self.path = [start]
+        self.positions = [world.positions_mm[start].copy()]
+        self.curve: list[list[float]] = []
+        self.crossed_at: float | None = None
+        self.g = np.zeros(world.graph.n)
+        self.ei = np.zeros(len(world.query_points_mm))
+        self.occ = np.full(len(world.query_points_mm), 0.5)
+
+    @property
+    def detection(self) -> float:
+        n = self.world.n_reachable
+        return 1.0 if n == 0 else float(self.detected.sum()) / n
+
+    def target_met(self) -> bool:
+        return self.detection >= self.config.stop.detection_target - 1e-12
+
+    def sense(self, apexes: NDArray, axes: NDArray, arcs: NDArray) -> bool:
+        """Sense at poses (with cumulative arc length each); True if the target was met."""
+        undetected = np.flatnonzero(self.world.tumor_reachable & ~self.detected)
+        res = self.world.sense(apexes, axes, undetected)
+        new = res.observed[~self.observed[res.observed]]
+        self.observed[new] = True
+        self.pending.append(new)
+        for arc, hits in zip(arcs, res.tumor_hits, strict=True):
+            if len(hits):
+                self.detected[hits] = True
+                self.curve.append([float(arc), self.detection])
+            if self.crossed_at is None and self.target_met():
+                self.crossed_at = float(arc)
+                return True
+        return False
+
+    def update_map(self) -> int:
+        new = np.concatenate(self.pending) if self.pending else np.zeros(0, np.int64)
+        self.pending = []
+        if len(new):
+            self.map.update(self.world.phi[new], self.world.query_labels[new])
+        return len(new)
+
+    def evaluate_ei(self) -> tuple[float, float]:
+        t0 = time.perf_counter()
+        p, std = self.map.predict(self.world.phi, self.world.phi_sq)
+        self.occ = p
+        self.ei = expected_improvement(p, std, float(p.max()), self.config.planner.xi)
+        t1 = time.perf_counter()
+        self.g = vertex_values(self.world.incidence, self.ei)
+        t2 = time.perf_counter()
+        return (t1 - t0) * 1e3, (t2 - t1) * 1e3
+
+    def execute(self, path: list[int], budget_mm: float) -> tuple[list[int], bool]:
+        """Move along ``path`` sensing every step; stop after ``budget_mm`` (at a vertex),
+        at the path's end, or when the target is met. Returns (vertices reached, met)."""
+        w = self.world
+        step = self.config.planner.step_mm
+        travelled = 0.0
+        reached = [path[0]]
+        for u, v in zip(path[:-1], path[1:], strict=True):
+            a, b = w.positions_mm[u], w.positions_mm[v]
+            seg = float(np.linalg.norm(b - a))
+            n = max(1, int(np.ceil(seg / step - 1e-9)))
+            t = np.arange(1, n + 1) / n
+            apexes = a + t[:, None] * (b - a)
+            axes = (1 - t)[:, None] * w.normals[u] + t[:, None] * w.normals[v]
+            axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+            arcs = self.length_mm + t * seg
+            met = self.sense(apexes, axes, arcs)
+            if met:
+                k = int(np.searchsorted(arcs, self.crossed_at or arcs[-1]))
+                frac = t[min(k, n - 1)]
+                self.length_mm += frac * seg
+                self.positions.append(apexes[min(k, n - 1)].copy())
+                if frac >= 1.0 - 1e-12:
+                    reached.append(v)
+                    self.path.append(v)
+                    self.current = v
+                return reached, True
+            self.length_mm += seg
+            travelled += seg
+            reached.append(v)
+            self.path.append(v)
+            self.positions.append(b.copy())
+            self.current = v
+            if travelled >= budget_mm - 1e-9 or self.length_mm >= self.config.stop.max_length_mm:
+                break
+        return reached, False
+
+
+def run_episode(
+    scenario: Scenario,
+    method: str,
+    *,
+    config: EpisodeConfig | None = None,
+    start_vertex: int | None = None,
+    seed: int = 0,
+    world: World | None = None,
+    on_iteration: Callable[[IterationView], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> EpisodeResult:
+    """Run one sensing episode of ``method`` on ``scenario``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    method : str — one of :data:`planner.config.METHODS`.
+    config : EpisodeConfig — sensor, map, planner and stop settings (defaults: paper).
+    start_vertex : int — the first pose; drawn from ``seed`` when None.
+    seed : int — recorded with the result; draws the start vertex when not given.
+    world : World — precomputed sensing geometry (built and cached when None).
+    on_iteration : called after every iteration with an :class:`IterationView`.
+    should_cancel : polled before every iteration; True raises :class:`EpisodeCancelled`.
+    """
+    config = config or EpisodeConfig()
+    planner = make_planner(method)
+    if world is None:
+        world = build_world(scenario, config)
+    n = scenario.workspace.n_vertices
+    if start_vertex is None:
+        start_vertex = start_vertex_for(scenario, seed)
+    if not 0 <= int(start_vertex) < n:
+        raise ConfigError(f"start_vertex {start_vertex} is not a workspace vertex (0..{n - 1})")
+    start = int(start_vertex)
+    t_start = time.perf_counter()
+    ep = _Episode(world, config, start)
+    stop = config.stop
+    timings = {k: 0.0 for k in ("map_update_ms", "ei_ms", "vertex_values_ms", "search_ms", "sensing_ms")}
+
+    # First observation at the start pose (Algorithm 1, line 7).
+    t0 = time.perf_counter()
+    ep.sense(world.positions_mm[start][None], world.normals[start][None], np.array([0.0]))
+    timings["sensing_ms"] += (time.perf_counter() - t0) * 1e3
+    records: list[IterationRecord] = []
+    reason = "target" if ep.crossed_at is not None else ""
+    iteration = 0
+    while not reason:
+        if should_cancel is not None and should_cancel():
+            raise EpisodeCancelled(f"episode of {method} on {scenario.id} cancelled")
+        iteration += 1
+        t0 = time.perf_counter()
+        n_new = ep.update_map()
+        t_map = (time.perf_counter() - t0) * 1e3
+        t_ei, t_vv = ep.evaluate_ei()
+        t0 = time.perf_counter()
+        ctx = PlanContext(world=world, config=config, g=ep.g, detected=ep.detected)
+        path, goal = planner.next_path(ctx, ep.current)
+        t_search = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        budget = config.planner.replan_mm if planner.replan else float("inf")
+        if len(path) < 2:
+            segment, met = [ep.current], False
+            reason = "stuck"
+        else:
+            segment, met = ep.execute(path, budget)
+        t_sense = (time.perf_counter() - t0) * 1e3
+        rec = IterationRecord(
+            iteration=iteration,
+            arc_length_mm=ep.length_mm,
+            detection_fraction=ep.detection,
+            max_ei=float(ep.g.max()) if len(ep.g) else 0.0,
+            goal_vertex=goal,
+            segment=segment,
+            map_update_ms=t_map,
+            ei_ms=t_ei,
+            vertex_values_ms=t_vv,
+            search_ms=t_search,
+            sensing_ms=t_sense,
+            new_points=n_new,
+        )
+        records.append(rec)
+        for key in timings:
+            timings[key] += getattr(rec, key)
+        if met:
+            reason = "target"
+        elif ep.length_mm >= stop.max_length_mm:
+            reason = "length_budget"
+        elif iteration >= stop.max_iterations:
+            reason = "iteration_budget"
+        if on_iteration is not None:
+            on_iteration(
+                IterationView(
+                    record=rec,
+                    query_points_mm=world.query_points_mm,
+                    occupancy=ep.occ,
+                    ei=ep.ei,
+                    probe_position_mm=ep.positions[-1],
+                    probe_normal=world.normals[ep.current],
+                    path_positions_mm=np.asarray(ep.positions),
+                )
+            )
+
+    # Final map: absorb what was sensed since the last update, then score it.
+    t0 = time.perf_counter()
+    ep.update_map()
+    timings["map_update_ms"] += (time.perf_counter() - t0) * 1e3
+    occ_eval, _ = ep.map.predict(world.eval_phi)
+    labels = scenario.anatomy.eval_labels
+    score = auprc(labels, occ_eval)
+    timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
+    reached = reason == "target"
+    n_tumor = len(world.tumor_points_mm)
+    return EpisodeResult(
+        scenario_id=scenario.id,
+        method=method,
+        start_vertex=start,
+        seed=int(seed),
+        reached=reached,
+        stop_reason=reason,
+        arc_length_mm=float(ep.crossed_at if ep.crossed_at is not None else ep.length_mm),
+        total_length_mm=float(ep.length_mm),
+        iterations=iteration,
+        detection_fraction=ep.detection,
+        reachable_fraction=(world.n_reachable / n_tumor) if n_tumor else 1.0,
+        auprc=score,
+        positive_rate=float(labels.mean()) if len(labels) else 0.0,
+        path=[int(v) for v in ep.path],
+        path_positions_mm=[[float(x) for x in p] for p in ep.positions],
+        detection_curve=[[0.0, 0.0], *ep.curve] if ep.curve and ep.curve[0][0] > 0 else ep.curve,
+        timings=timings,
+        records=records,
+        config=config.to_dict(),
+    )
