@@ -1,0 +1,73 @@
+"""The app factory: settings in, a wired FastAPI app out.
+
+``create_app(settings)`` builds the job store and dispatcher, installs the error mapping
+and one router per resource. With API tokens configured every route but ``/health`` —
+the OpenAPI document and the docs page included — requires a bearer token.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import Depends, FastAPI
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse
+
+from service.deps import require_token
+from service.dispatcher import Dispatcher
+from service.errors import install_error_handlers
+from service.jobstore import JobStore
+from service.routers import health, jobs, scenarios
+from service.settings import Settings
+
+__all__ = ["create_app"]
+
+DESCRIPTION = """Plan ultrasound-probe sensing paths over an organ surface to map tumors.
+
+Submit a sensing job (`POST /jobs`), follow it (`GET /jobs/{id}/events`, Server-Sent
+Events), fetch its result and its MCAP log (opens in Foxglove's 3D panel)."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    settings.ensure_dirs()
+    store = JobStore(settings.database)
+    dispatcher = Dispatcher(settings, store)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await dispatcher.start()
+        try:
+            yield
+        finally:
+            await dispatcher.stop()
+
+    app = FastAPI(
+        title="anatomap",
+        description=DESCRIPTION,
+        version="0.1.0",
+        lifespan=lifespan,
+        openapi_url=None,
+        docs_url=None,
+        redoc_url=None,
+    )
+    app.state.settings = settings
+    app.state.job_store = store
+    app.state.dispatcher = dispatcher
+    install_error_handlers(app)
+    protected = [Depends(require_token)]
+    app.include_router(health.router)
+    app.include_router(scenarios.router, dependencies=protected)
+    app.include_router(jobs.router, dependencies=protected)
+
+    @app.get("/openapi.json", include_in_schema=False, dependencies=protected)
+    def openapi() -> dict[str, Any]:
+        return app.openapi()
+
+    @app.get("/docs", include_in_schema=False, dependencies=protected)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="anatomap API")
+
+    return app

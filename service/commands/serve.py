@@ -1,0 +1,42 @@
+"""``anatomap serve``: run the REST service (uvicorn) on a data folder."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "serve",
+        help="run the REST service",
+        description=(
+            "Serve the anatomap REST API. Settings come from ANATOMAP_* environment "
+            "variables (see service.settings.Settings); --data overrides ANATOMAP_DATA_DIR."
+        ),
+    )
+    parser.add_argument("--host", default="127.0.0.1", help="interface (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
+    parser.add_argument("--data", default=None, help="data folder: job database, scenarios, logs")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes")
+    parser.add_argument("--log-level", default="info", help="uvicorn log level")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    overrides: dict[str, Any] = {}
+    if args.data:
+        overrides["data_dir"] = args.data
+    if args.workers:
+        overrides["workers"] = args.workers
+    settings = Settings(**overrides)
+    app = create_app(settings)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    return 0

@@ -1,0 +1,62 @@
+"""Dependencies the routes declare by type (``SettingsDep``, ``JobStoreDep``, ...).
+
+The objects live on ``app.state``, put there by :func:`service.app.create_app`; nothing
+is built at import time.
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from service.dispatcher import Dispatcher
+from service.errors import Unauthorized
+from service.jobstore import JobStore
+from service.settings import Settings
+
+__all__ = ["DispatcherDep", "JobStoreDep", "SettingsDep", "require_token"]
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_job_store(request: Request) -> JobStore:
+    store: JobStore = request.app.state.job_store
+    return store
+
+
+def get_dispatcher(request: Request) -> Dispatcher:
+    dispatcher: Dispatcher = request.app.state.dispatcher
+    return dispatcher
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+JobStoreDep = Annotated[JobStore, Depends(get_job_store)]
+DispatcherDep = Annotated[Dispatcher, Depends(get_dispatcher)]
+
+_bearer = HTTPBearer(auto_error=False, description="One of ANATOMAP_API_TOKENS, when set.")
+
+
+def require_token(
+    settings: SettingsDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    """Pass when no tokens are configured or the bearer token matches one of them.
+
+    Every configured token is compared (``hmac.compare_digest``), so the time taken does
+    not reveal which one, or how much of one, matched.
+    """
+    tokens = settings.tokens
+    if not tokens:
+        return
+    given = credentials.credentials.encode() if credentials is not None else b""
+    ok = False
+    for token in tokens:
+        ok |= hmac.compare_digest(given, token.encode())
+    if not ok:
+        raise Unauthorized("a valid bearer token is required (Authorization: Bearer <token>)")

@@ -1,0 +1,242 @@
+"""The dispatcher: moves queued jobs onto a bounded executor and records how they end.
+
+It runs as one asyncio task in the server. Every blocking step (SQLite, fsync'd event
+appends) goes through :func:`asyncio.to_thread`; the jobs themselves run in worker
+processes (:func:`service.worker.run_job`) on a ``concurrent.futures.Executor``: a local
+``ProcessPoolExecutor`` (spawned processes, ``settings.workers`` of them) or, when
+``settings.scheduler`` is set, a Dask cluster's executor. At most ``settings.workers``
+jobs are in flight either way.
+
+Durability. A state change is appended to the job's event log *before* the database
+records it; :func:`recover` (at start-up) reconciles the two, so a crash between them
+loses nothing: a running job whose log already ends in a terminal event takes that
+state; otherwise it is re-queued (up to ``max_attempts`` runs) or failed with the reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import multiprocessing
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from service.eventlog import append_event, is_terminal, read_events, repair
+from service.jobfiles import JobFiles
+from service.jobstore import Job, JobStore
+from service.settings import Settings
+from service.worker import init_worker, run_job
+
+__all__ = ["Dispatcher", "recover"]
+
+log = logging.getLogger("anatomap.service")
+
+
+def recover(settings: Settings, store: JobStore) -> dict[str, int]:
+    """Reconcile jobs left ``running`` by a crash; returns counts per decision."""
+    counts = {"requeued": 0, "failed": 0, "finished": 0}
+    for job in store.list(state="queued", limit=1_000_000):
+        repair(JobFiles.of(settings.jobs_dir, job.id).events)
+    for job in store.list(state="running", limit=1_000_000):
+        files = JobFiles.of(settings.jobs_dir, job.id)
+        files.dir.mkdir(parents=True, exist_ok=True)
+        repair(files.events)
+        last = None
+        for _, event in read_events(files.events):
+            if is_terminal(event):
+                last = event
+        if last is not None:
+            store.finish(
+                job.id, last["state"], error=last.get("error"), summary=last.get("summary")
+            )
+            counts["finished"] += 1
+        elif job.cancel_requested:
+            _record(settings, store, job, "cancelled", "cancelled on request (server restarted)")
+            counts["finished"] += 1
+        elif job.attempts < settings.max_attempts:
+            reason = (
+                f"the server stopped while attempt {job.attempts} was running; re-queued "
+                f"(at most {settings.max_attempts} attempts)"
+            )
+            append_event(files.events, {"type": "state", "state": "queued", "reason": reason})
+            store.requeue(job.id)
+            counts["requeued"] += 1
+        else:
+            reason = (
+                f"interrupted by a server restart during attempt {job.attempts} of "
+                f"{settings.max_attempts}; not retried"
+            )
+            _record(settings, store, job, "failed", reason)
+            counts["failed"] += 1
+    return counts
+
+
+def _record(
+    settings: Settings,
+    store: JobStore,
+    job: Job,
+    state: str,
+    error: str | None,
+    summary: dict[str, Any] | None = None,
+) -> None:
+    """Append the terminal event, then record it in the database (in that order)."""
+    files = JobFiles.of(settings.jobs_dir, job.id)
+    event: dict[str, Any] = {"type": "state", "state": state, "attempt": job.attempts}
+    if error:
+        event["error"] = error
+    if summary:
+        event["summary"] = summary
+    append_event(files.events, event)
+    store.finish(job.id, state, error=error, summary=summary)
+
+
+class Dispatcher:
+    """Feeds queued jobs to the executor; call :meth:`start` and :meth:`stop` from the
+    server's lifespan and :meth:`wake` after enqueuing."""
+
+    def __init__(self, settings: Settings, store: JobStore) -> None:
+        self.settings = settings
+        self.store = store
+        self.capacity = settings.workers
+        self._executor: Executor | None = None
+        self._client: Any = None
+        self._running: dict[str, asyncio.Future[Any]] = {}
+        self._wakeup = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._loop_ref: asyncio.AbstractEventLoop | None = None
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def _make_executor(self) -> Executor:
+        if self.settings.scheduler:
+            from distributed import Client
+
+            if self._client is None:
+                self._client = Client(self.settings.scheduler)
+            executor: Executor = self._client.get_executor()
+            return executor
+        return ProcessPoolExecutor(
+            max_workers=self.settings.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=init_worker,
+        )
+
+    async def start(self) -> None:
+        self._loop_ref = asyncio.get_running_loop()
+        counts = await asyncio.to_thread(recover, self.settings, self.store)
+        if any(counts.values()):
+            log.warning("recovered jobs after restart: %s", counts)
+        self._executor = await asyncio.to_thread(self._make_executor)
+        self._task = asyncio.create_task(self._loop(), name="anatomap-dispatcher")
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+        if self._client is not None:
+            await asyncio.to_thread(self._client.close)
+
+    def wake(self) -> None:
+        """Look at the queue now (callable from any thread)."""
+        if self._loop_ref is not None and not self._loop_ref.is_closed():
+            self._loop_ref.call_soon_threadsafe(self._wakeup.set)
+
+    @property
+    def running(self) -> int:
+        return len(self._running)
+
+    # ---------------------------------------------------------------- the loop
+
+    async def _loop(self) -> None:
+        while True:
+            try:
+                while len(self._running) < self.capacity:
+                    job = await asyncio.to_thread(self.store.claim_next)
+                    if job is None:
+                        break
+                    await self._dispatch(job)
+            except Exception:  # keep dispatching whatever one job did
+                log.exception("dispatcher error")
+            self._wakeup.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wakeup.wait(), timeout=1.0)
+
+    async def _dispatch(self, job: Job) -> None:
+        files = JobFiles.of(self.settings.jobs_dir, job.id)
+
+        def prepare() -> None:
+            files.dir.mkdir(parents=True, exist_ok=True)
+            files.attempt_file.write_text(str(job.attempts))
+            append_event(
+                files.events, {"type": "state", "state": "running", "attempt": job.attempts}
+            )
+
+        await asyncio.to_thread(prepare)
+        spec = {
+            "id": job.id,
+            "kind": job.kind,
+            "params": job.params,
+            "job_dir": str(files.dir),
+            "store_dir": str(self.settings.scenario_store),
+            "attempt": job.attempts,
+        }
+        assert self._executor is not None
+        try:
+            future: Future[Any] = self._executor.submit(run_job, spec)
+        except (BrokenProcessPool, RuntimeError) as exc:
+            await self._replace_pool()
+            await asyncio.to_thread(self._after_crash, job, f"could not start: {exc}")
+            return
+        wrapped = asyncio.wrap_future(future)
+        self._running[job.id] = wrapped
+        wrapped.add_done_callback(lambda f: asyncio.ensure_future(self._complete(job, f)))
+
+    async def _complete(self, job: Job, future: asyncio.Future[Any]) -> None:
+        try:
+            try:
+                outcome = future.result()
+            except BrokenProcessPool as exc:
+                await self._replace_pool()
+                await asyncio.to_thread(self._after_crash, job, f"worker process died: {exc}")
+                return
+            except Exception as exc:
+                outcome = {"state": "failed", "error": f"worker error: {exc!r}", "summary": None}
+            if outcome["state"] == "abandoned":
+                return
+            await asyncio.to_thread(
+                _record,
+                self.settings,
+                self.store,
+                job,
+                outcome["state"],
+                outcome.get("error"),
+                outcome.get("summary"),
+            )
+        except Exception:
+            log.exception("could not record the outcome of job %s", job.id)
+        finally:
+            self._running.pop(job.id, None)
+            self._wakeup.set()
+
+    def _after_crash(self, job: Job, reason: str) -> None:
+        current = self.store.get(job.id)
+        if current is None or current.state != "running":
+            return
+        if current.attempts < self.settings.max_attempts and not current.cancel_requested:
+            files = JobFiles.of(self.settings.jobs_dir, job.id)
+            append_event(files.events, {"type": "state", "state": "queued", "reason": reason})
+            self.store.requeue(job.id)
+        else:
+            _record(self.settings, self.store, current, "failed", reason)
+
+    async def _replace_pool(self) -> None:
+        if isinstance(self._executor, ProcessPoolExecutor) and getattr(
+            self._executor, "_broken", False
+        ):
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = await asyncio.to_thread(self._make_executor)

@@ -1,0 +1,173 @@
+"""Job operations shared by the routers: validate, enqueue durably, cancel, describe."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+from planner.config import METHODS, EpisodeConfig
+from planner.errors import ConfigError
+from planner.scenario import read_manifest, scenario_dir
+from service.dispatcher import Dispatcher
+from service.errors import JobConflict, JobNotFound
+from service.eventlog import append_event
+from service.jobfiles import JobFiles
+from service.jobstore import Job, JobStore
+from service.models import JobCreate, JobPublic, Progress
+from service.settings import Settings
+
+__all__ = ["cancel", "enqueue", "get_job", "public_job", "sense_params"]
+
+_MIN_LATTICE_MM = 0.5
+
+
+def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
+    """Check a job request against the scenario and the service limits; the stored params.
+
+    Raises ``ScenarioNotFound`` (404) or ``ConfigError`` (422) naming the bad field.
+    """
+    manifest = read_manifest(scenario_dir(settings.scenario_store, body.scenario_id))
+    if body.method not in METHODS:
+        raise ConfigError(f"method must be one of {list(METHODS)}, got {body.method!r}")
+    try:
+        config = EpisodeConfig.from_dict(body.config())
+    except ConfigError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ConfigError(f"invalid planner parameters: {exc}") from exc
+    if config.stop.max_iterations > settings.max_iterations:
+        raise ConfigError(
+            f"stop.max_iterations must be at most {settings.max_iterations} on this server, "
+            f"got {config.stop.max_iterations}"
+        )
+    hinges = math.prod(config.map.hinges)
+    if hinges > settings.max_hinges:
+        raise ConfigError(
+            f"map.hinges has {hinges} hinges; this server allows at most {settings.max_hinges}"
+        )
+    if config.map.lattice_mm < _MIN_LATTICE_MM:
+        raise ConfigError(f"map.lattice_mm must be at least {_MIN_LATTICE_MM} mm on this server")
+    n_vertices = int(manifest.get("counts", {}).get("vertices", 0))
+    if body.start_vertex is not None and body.start_vertex >= n_vertices:
+        raise ConfigError(
+            f"start_vertex {body.start_vertex} is out of range: scenario "
+            f"{body.scenario_id!r} has {n_vertices} workspace vertices"
+        )
+    return {
+        "scenario_id": body.scenario_id,
+        "method": body.method,
+        "start_vertex": body.start_vertex,
+        "seed": body.seed,
+        "config": json.loads(json.dumps(config.to_dict())),
+    }
+
+
+def enqueue(
+    settings: Settings,
+    store: JobStore,
+    dispatcher: Dispatcher,
+    job_id: str,
+    kind: str,
+    params: dict[str, Any],
+    *,
+    cleanup: Path | None = None,
+) -> Job:
+    """Make the job durable (event log, then database row), then wake the dispatcher.
+
+    When this returns, the job survives a crash: that is what the 202 promises.
+    """
+    files = JobFiles.of(settings.jobs_dir, job_id)
+    files.dir.mkdir(parents=True, exist_ok=False)
+    try:
+        append_event(files.events, {"type": "state", "state": "queued", "kind": kind})
+        job = store.create(job_id, kind, params, max_queue=settings.max_queue)
+    except BaseException:
+        shutil.rmtree(files.dir, ignore_errors=True)
+        if cleanup is not None:
+            shutil.rmtree(cleanup, ignore_errors=True)
+        raise
+    dispatcher.wake()
+    return job
+
+
+def get_job(store: JobStore, job_id: str) -> Job:
+    job = store.get(job_id)
+    if job is None:
+        raise JobNotFound(f"no job {job_id!r}")
+    return job
+
+
+def cancel(settings: Settings, store: JobStore, job: Job) -> Job:
+    """Cancel a queued job at once, or ask a running one to stop at its next iteration."""
+    files = JobFiles.of(settings.jobs_dir, job.id)
+    if job.state == "queued" and store.cancel_queued(job.id):
+        append_event(
+            files.events,
+            {"type": "state", "state": "cancelled", "error": "cancelled before it started"},
+        )
+        return get_job(store, job.id)
+    job = get_job(store, job.id)
+    if job.state == "running":
+        store.request_cancel(job.id)
+        files.cancel_flag.touch()
+        return get_job(store, job.id)
+    raise JobConflict(f"job {job.id} is already {job.state}; nothing to cancel")
+
+
+def _progress(files: JobFiles) -> Progress:
+    """The latest iteration event, read from the end of the event log."""
+    try:
+        with open(files.events, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 65536))
+            tail = f.read()
+    except FileNotFoundError:
+        return Progress()
+    for raw in reversed(tail.split(b"\n")):
+        try:
+            event = json.loads(raw)
+        except ValueError:
+            continue
+        if isinstance(event, dict) and event.get("type") == "iteration":
+            return Progress(
+                iteration=event.get("iteration"),
+                arc_length_mm=event.get("arc_length_mm"),
+                detection_fraction=event.get("detection_fraction"),
+                max_ei=event.get("max_ei"),
+            )
+    return Progress()
+
+
+def public_job(settings: Settings, job: Job) -> JobPublic:
+    files = JobFiles.of(settings.jobs_dir, job.id)
+    base = f"/jobs/{job.id}"
+    started, finished = job.started_at, job.finished_at
+    timings: dict[str, float | None] = {
+        "queued_s": (started - job.created_at) if started else None,
+        "run_s": (finished - started) if finished and started else None,
+    }
+    links = {"self": base, "events": f"{base}/events"}
+    if job.state == "succeeded":
+        links["result"] = f"{base}/result"
+    if job.kind == "sense":
+        links["log"] = f"{base}/log.mcap"
+    return JobPublic(
+        id=job.id,
+        kind=job.kind,  # type: ignore[arg-type]
+        state=job.state,  # type: ignore[arg-type]
+        params=job.params,
+        created_at=job.created_at,
+        started_at=started,
+        finished_at=finished,
+        attempts=job.attempts,
+        cancel_requested=job.cancel_requested,
+        error=job.error,
+        progress=_progress(files),
+        timings=timings,
+        summary=job.summary,
+        links=links,
+    )

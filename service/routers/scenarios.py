@@ -1,0 +1,104 @@
+"""Scenarios: list, inspect, download the surface mesh, upload a CT pair to ingest."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path, Request
+from fastapi.responses import FileResponse
+
+from planner.errors import ScenarioNotFound
+from planner.scenario import list_scenarios, read_manifest, scenario_dir
+from service.deps import DispatcherDep, JobStoreDep, SettingsDep
+from service.jobs_service import enqueue, public_job
+from service.models import SCENARIO_ID_PATTERN, JobPublic, ScenarioList, ScenarioPublic
+from service.uploads import receive_pair
+
+router = APIRouter(prefix="/scenarios", tags=["scenarios"])
+
+ScenarioId = Annotated[str, Path(pattern=SCENARIO_ID_PATTERN, max_length=128)]
+
+_UPLOAD_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["volume", "segmentation"],
+                    "properties": {
+                        "volume": {"type": "string", "format": "binary"},
+                        "segmentation": {"type": "string", "format": "binary"},
+                        "case_id": {"type": "string", "maxLength": 128},
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+def _public(manifest: dict[str, Any]) -> ScenarioPublic:
+    return ScenarioPublic(
+        id=manifest["id"],
+        counts=manifest.get("counts", {}),
+        tumors=manifest.get("tumors", []),
+        anatomy_box_mm=manifest.get("anatomy_box_mm", []),
+        has_surface=bool(manifest.get("has_surface")),
+        meta=manifest.get("meta", {}),
+    )
+
+
+@router.get("", response_model=ScenarioList)
+def get_scenarios(settings: SettingsDep) -> ScenarioList:
+    return ScenarioList(scenarios=[_public(m) for m in list_scenarios(settings.scenario_store)])
+
+
+@router.get("/{scenario_id}", response_model=ScenarioPublic)
+def get_scenario(scenario_id: ScenarioId, settings: SettingsDep) -> ScenarioPublic:
+    return _public(read_manifest(scenario_dir(settings.scenario_store, scenario_id)))
+
+
+@router.get(
+    "/{scenario_id}/surface.ply",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def get_surface(scenario_id: ScenarioId, settings: SettingsDep) -> FileResponse:
+    directory = scenario_dir(settings.scenario_store, scenario_id)
+    read_manifest(directory)
+    path = directory / "surface.ply"
+    if not path.is_file():
+        raise ScenarioNotFound(f"scenario {scenario_id!r} has no surface mesh")
+    return FileResponse(path, media_type="application/octet-stream", filename="surface.ply")
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=JobPublic,
+    openapi_extra=_UPLOAD_BODY,
+    responses={413: {"description": "upload too large"}, 429: {"description": "queue full"}},
+)
+async def upload_scenario(
+    request: Request, settings: SettingsDep, store: JobStoreDep, dispatcher: DispatcherDep
+) -> JobPublic:
+    """Upload a volume + segmentation NIfTI pair; 202 with the ingestion job."""
+    import asyncio
+
+    from service.jobstore import JobStore
+
+    job_id = JobStore.new_id()
+    pair = await receive_pair(
+        request, settings.uploads_dir / job_id, max_bytes=settings.max_upload_bytes
+    )
+    params = {
+        "upload_dir": str(pair.dir),
+        "volume_name": pair.files["volume"].name,
+        "segmentation_name": pair.files["segmentation"].name,
+        "case_id": pair.fields.get("case_id") or None,
+    }
+    job = await asyncio.to_thread(
+        enqueue, settings, store, dispatcher, job_id, "ingest", params, cleanup=pair.dir
+    )
+    return public_job(settings, job)

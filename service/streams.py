@@ -1,0 +1,100 @@
+"""Tails for live jobs: the event log as Server-Sent Events, a growing MCAP log as bytes."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+from fastapi.sse import ServerSentEvent
+
+from service.eventlog import TERMINAL_STATES, EventTail
+from service.jobfiles import JobFiles
+from service.jobstore import JobStore
+from service.mcaplog import size_path
+
+__all__ = ["mcap_tail", "sse_events"]
+
+_DB_CHECK_EVERY_S = 1.0
+_CHUNK = 1 << 20
+
+
+async def sse_events(
+    files: JobFiles, store: JobStore, job_id: str, after: int, poll_s: float
+) -> AsyncIterator[ServerSentEvent]:
+    """Every event after id ``after``, then new ones as they are appended, until the job's
+    terminal state event. Event ids are line numbers of the log, so a client resumes with
+    ``Last-Event-ID``; a finished job replays its log and the stream ends."""
+    tail = EventTail(files.events, after)
+    idle_s = 0.0
+    while True:
+        events = await asyncio.to_thread(tail.poll)
+        for event_id, event in events:
+            yield ServerSentEvent(
+                raw_data=json.dumps(event, separators=(",", ":")),
+                event=str(event.get("type", "message")),
+                id=str(event_id),
+            )
+        if tail.finished:
+            return
+        if events:
+            idle_s = 0.0
+            continue
+        idle_s += poll_s
+        if idle_s >= _DB_CHECK_EVERY_S:
+            idle_s = 0.0
+            job = await asyncio.to_thread(store.get, job_id)
+            if job is not None and job.state in TERMINAL_STATES:
+                # The database is final but the log lacks the terminal line (a crash
+                # between the two writes): read once more, then say so ourselves.
+                for event_id, event in await asyncio.to_thread(tail.poll):
+                    yield ServerSentEvent(
+                        raw_data=json.dumps(event), event=str(event.get("type")), id=str(event_id)
+                    )
+                if not tail.finished:
+                    data: dict[str, Any] = {"type": "state", "state": job.state}
+                    if job.error:
+                        data["error"] = job.error
+                    yield ServerSentEvent(raw_data=json.dumps(data), event="state")
+                return
+        await asyncio.sleep(poll_s)
+
+
+def _readable(path: Path) -> int | None:
+    """Bytes of a log being written that end on a record boundary; None once closed."""
+    try:
+        return int(size_path(path).read_text())
+    except FileNotFoundError:
+        return None
+    except ValueError:
+        return 0
+
+
+async def mcap_tail(
+    stream: Any, path: Path, store: JobStore, job_id: str, *, follow: bool, poll_s: float
+) -> AsyncIterator[bytes]:
+    """Bytes of the open MCAP ``stream`` (the attempt's file at ``path``): what is written
+    so far, and with ``follow`` everything up to the end of the run."""
+    sent = 0
+    try:
+        while True:
+            limit = await asyncio.to_thread(_readable, path)
+            while limit is None or sent < limit:
+                want = _CHUNK if limit is None else min(_CHUNK, limit - sent)
+                data = await asyncio.to_thread(stream.read, want)
+                if not data:
+                    break
+                sent += len(data)
+                yield data
+            if limit is None or not follow:
+                return
+            job = await asyncio.to_thread(store.get, job_id)
+            if job is None or job.state in TERMINAL_STATES:
+                if await asyncio.to_thread(_readable, path) is None:
+                    continue  # closed meanwhile: send the summary section too
+                return
+            await asyncio.sleep(poll_s)
+    finally:
+        stream.close()

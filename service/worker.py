@@ -1,0 +1,213 @@
+"""What runs inside a worker process (local pool or Dask worker): one job, start to end.
+
+:func:`run_job` never raises: it returns an outcome ``{"state", "error", "summary"}``
+for the server to record. Progress goes to the job's event log (fsync'd per line) and
+its MCAP log, both on disk, so the server learns of it durably and a restarted server
+replays it. The worker stops at the next iteration when the job's ``cancel`` flag appears
+(→ ``cancelled``) or when its attempt is superseded after a restart (→ ``abandoned``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import os
+import shutil
+import signal
+import sys
+import traceback
+from pathlib import Path
+from typing import Any
+
+from service.eventlog import append_event
+from service.jobfiles import JobFiles, write_json_atomic
+
+__all__ = ["init_worker", "run_job"]
+
+Outcome = dict[str, Any]
+
+
+def init_worker() -> None:
+    """Pool initializer: on Linux, die with the server (``PR_SET_PDEATHSIG``), so a
+    ``kill -9`` of the server leaves no orphan writing to a job it no longer owns."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class _Stop(Exception):
+    def __init__(self, state: str) -> None:
+        super().__init__(state)
+        self.state = state
+
+
+def run_job(spec: dict[str, Any]) -> Outcome:
+    """Run the job described by ``spec`` (plain data, so Dask can ship it).
+
+    ``spec`` keys: ``id``, ``kind`` (``sense`` | ``ingest``), ``params``, ``job_dir``,
+    ``store_dir``, ``attempt``.
+    """
+    files = JobFiles(Path(spec["job_dir"]))
+    try:
+        if spec["kind"] == "sense":
+            return _run_sense(spec, files)
+        if spec["kind"] == "ingest":
+            return _run_ingest(spec, files)
+        return _failed(f"unknown job kind {spec['kind']!r}")
+    except _Stop as stop:
+        return {"state": stop.state, "error": _stop_reason(stop.state), "summary": None}
+    except Exception as exc:
+        from planner.errors import AnatomapError
+
+        if isinstance(exc, AnatomapError):
+            return _failed(str(exc))
+        tb = traceback.format_exc(limit=8)
+        return _failed(f"internal error: {type(exc).__name__}: {exc}\n{tb}")
+
+
+def _failed(reason: str) -> Outcome:
+    return {"state": "failed", "error": reason, "summary": None}
+
+
+def _stop_reason(state: str) -> str:
+    if state == "cancelled":
+        return "cancelled on request"
+    return "superseded by a newer attempt"
+
+
+def _checker(files: JobFiles, attempt: int) -> Any:
+    def should_stop() -> str | None:
+        if files.cancel_flag.exists():
+            return "cancelled"
+        if files.current_attempt() != attempt:
+            return "abandoned"
+        return None
+
+    return should_stop
+
+
+def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
+    from planner.config import EpisodeConfig
+    from planner.episode import EpisodeCancelled, run_episode
+    from planner.scenario import load_scenario, scenario_dir
+    from service.mcaplog import McapLog
+
+    params = spec["params"]
+    attempt = int(spec["attempt"])
+    should_stop = _checker(files, attempt)
+    if (state := should_stop()) is not None:
+        raise _Stop(state)
+    scenario = load_scenario(scenario_dir(spec["store_dir"], params["scenario_id"]))
+    config = EpisodeConfig.from_dict(params.get("config") or {})
+    mcap_path = files.mcap_attempt(attempt)
+    log = McapLog(mcap_path)
+    stopped: list[str] = []
+
+    def on_iteration(view: Any) -> None:
+        log.iteration(view)
+        record = dataclasses.asdict(view.record)
+        event = {"type": "iteration", "attempt": attempt, **_plain(record)}
+        append_event(files.events, event)
+
+    def should_cancel() -> bool:
+        state = should_stop()
+        if state is not None:
+            stopped.append(state)
+            return True
+        return False
+
+    try:
+        log.start(
+            scenario,
+            {
+                "job_id": spec["id"],
+                "scenario_id": scenario.id,
+                "method": params["method"],
+                "seed": str(params.get("seed", 0)),
+                "attempt": str(attempt),
+            },
+        )
+        try:
+            result = run_episode(
+                scenario,
+                params["method"],
+                config=config,
+                start_vertex=params.get("start_vertex"),
+                seed=int(params.get("seed", 0)),
+                on_iteration=on_iteration,
+                should_cancel=should_cancel,
+            )
+        except EpisodeCancelled as exc:
+            raise _Stop(stopped[-1] if stopped else "cancelled") from exc
+    finally:
+        log.close()
+        if not stopped or stopped[-1] != "abandoned":
+            os.replace(mcap_path, files.mcap)
+    data = _plain(result.to_dict())
+    write_json_atomic(files.result, data)
+    return {"state": "succeeded", "error": None, "summary": summarize(data)}
+
+
+def summarize(result: dict[str, Any]) -> dict[str, Any]:
+    """The headline numbers of a sensing result, for ``GET /jobs/{id}``."""
+    keys = (
+        "scenario_id",
+        "method",
+        "start_vertex",
+        "seed",
+        "reached",
+        "arc_length_mm",
+        "auprc",
+        "positive_rate",
+        "stop_reason",
+    )
+    out = {k: result.get(k) for k in keys}
+    iterations = result.get("iterations")
+    out["iterations"] = len(iterations) if isinstance(iterations, list) else iterations
+    return out
+
+
+def _run_ingest(spec: dict[str, Any], files: JobFiles) -> Outcome:
+    from pipeline.ingest import ingest_pair
+
+    params = spec["params"]
+    upload_dir = Path(params["upload_dir"])
+    try:
+        result = ingest_pair(
+            upload_dir / params["volume_name"],
+            upload_dir / params["segmentation_name"],
+            spec["store_dir"],
+            case_id=params.get("case_id"),
+        )
+    finally:
+        shutil.rmtree(upload_dir, ignore_errors=True)
+    data = _plain(dataclasses.asdict(result) if _is_instance(result) else vars(result))
+    write_json_atomic(files.result, data)
+    append_event(files.events, {"type": "ingested", "scenario_id": data.get("scenario_id")})
+    summary = {k: data.get(k) for k in ("scenario_id", "path", "skipped")}
+    return {"state": "succeeded", "error": None, "summary": summary}
+
+
+def _plain(data: Any) -> Any:
+    """numpy scalars/arrays and paths → JSON types, recursively."""
+    import numpy as np
+
+    if isinstance(data, dict):
+        return {str(k): _plain(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [_plain(v) for v in data]
+    if isinstance(data, np.ndarray):
+        return data.tolist()
+    if isinstance(data, np.generic):
+        return data.item()
+    if isinstance(data, Path):
+        return str(data)
+    return data
+
+
+def _is_instance(obj: Any) -> bool:
+    return dataclasses.is_dataclass(obj) and not isinstance(obj, type)
