@@ -16,6 +16,8 @@ from planner.sensor import Cone
 
 __all__ = ["crop_truth", "evaluation_region", "reach_bounds", "resample_nearest"]
 
+_TIE_BREAK_MM = np.array([1.1e-4, 1.3e-4, 1.7e-4])
+
 
 def resample_nearest(
     volumes: list[NDArray[np.generic]],
@@ -50,13 +52,17 @@ def resample_nearest(
     out_affine[:3, 3] = box_min
     inv = np.linalg.inv(np.asarray(affine, dtype=np.float64))
     m = inv[:3, :3] @ out_affine[:3, :3]  # output index → input index (linear part)
-    t = inv[:3, :3] @ out_affine[:3, 3] + inv[:3, 3] - np.asarray(offset, dtype=np.float64)
+    # Sample a hair off the voxel centres (in world) so that ties between two input
+    # voxels resolve to the same world voxel whatever the input's axis directions.
+    t = inv[:3, :3] @ (out_affine[:3, 3] + _TIE_BREAK_MM) + inv[:3, 3]
+    off = np.asarray(offset, dtype=np.int64)[:, None, None]
     src_shape = np.array(volumes[0].shape)
     outs = [np.zeros(shape, dtype=v.dtype) for v in volumes]
     jj, kk = np.meshgrid(np.arange(shape[1]), np.arange(shape[2]), indexing="ij")
     base = m[:, 1, None, None] * jj + m[:, 2, None, None] * kk + t[:, None, None]
     for i in range(shape[0]):
-        src = np.rint(base + m[:, 0, None, None] * i).astype(np.int64)
+        # Round in the image's own index space (as LabelVolume.lookup does), then shift.
+        src = np.rint(base + m[:, 0, None, None] * i).astype(np.int64) - off
         ok = np.all((src >= 0) & (src < src_shape[:, None, None]), axis=0)
         if not ok.any():
             continue

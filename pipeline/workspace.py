@@ -57,7 +57,7 @@ def raycast_top(
     origin_xz_mm: tuple[float, float],
     spacing_mm: float,
     shape: tuple[int, int],
-) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Most anterior mesh intersection of each grid ray cast along −y.
 
     Parameters
@@ -72,6 +72,8 @@ def raycast_top(
     -------
     y_mm : (nx, nz) float64 — y of the hit, NaN where the ray misses.
     face : (nx, nz) int64 — index of the hit face, −1 where the ray misses.
+    bary : (nx, nz, 2) float64 — barycentric (u, v) of the hit in its face (weights of
+        the face's second and third vertex).
     """
     tri = np.asarray(vertices_mm, dtype=np.float64)[np.asarray(faces)]  # (F, 3, 3)
     x0, z0 = origin_xz_mm
@@ -85,8 +87,9 @@ def raycast_top(
     count = ni * nj
     y_out = np.full(shape, np.nan)
     f_out = np.full(shape, -1, dtype=np.int64)
+    uv_out = np.zeros((*shape, 2))
     if count.sum() == 0:
-        return y_out, f_out
+        return y_out, f_out, uv_out
     f = np.repeat(np.arange(len(tri)), count)
     start = np.repeat(np.cumsum(count) - count, count)
     local = np.arange(len(f)) - start
@@ -104,19 +107,20 @@ def raycast_top(
     hit = ok & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
     y = a[:, 1] + u * (b[:, 1] - a[:, 1]) + v * (c[:, 1] - a[:, 1])
     cell = (ii * nz + jj)[hit]
-    y, fh = y[hit], f[hit]
+    y, fh, uv = y[hit], f[hit], np.stack([u[hit], v[hit]], axis=1)
     order = np.lexsort((y, cell))
-    cell, y, fh = cell[order], y[order], fh[order]
+    cell, y, fh, uv = cell[order], y[order], fh[order], uv[order]
     last = np.r_[cell[1:] != cell[:-1], True]
     y_out.ravel()[cell[last]] = y[last]
     f_out.ravel()[cell[last]] = fh[last]
-    return y_out, f_out
+    uv_out.reshape(-1, 2)[cell[last]] = uv[last]
+    return y_out, f_out, uv_out
 
 
 def _grid(
     vertices: NDArray[np.float64],
     faces: NDArray[np.int64],
-    face_normals: NDArray[np.float64],
+    vertex_normals: NDArray[np.float64],
     spacing: float,
     min_cos: float,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
@@ -125,12 +129,18 @@ def _grid(
     nz = math.floor((hi[2] - lo[2]) / spacing) + 1
     x0 = lo[0] + (hi[0] - lo[0] - (nx - 1) * spacing) / 2.0
     z0 = lo[2] + (hi[2] - lo[2] - (nz - 1) * spacing) / 2.0
-    y, face = raycast_top(vertices, faces, (x0, z0), spacing, (nx, nz))
-    keep = face >= 0
-    keep[keep] = face_normals[face[keep]] @ _ANTERIOR >= min_cos
-    ii, jj = np.nonzero(keep)
+    y, face, uv = raycast_top(vertices, faces, (x0, z0), spacing, (nx, nz))
+    ii, jj = np.nonzero(face >= 0)
+    tri = faces[face[ii, jj]]
+    u, v = uv[ii, jj, 0:1], uv[ii, jj, 1:2]
+    # Smooth surface normal at the hit: vertex normals interpolated over the face.
+    n = (1 - u - v) * vertex_normals[tri[:, 0]] + u * vertex_normals[tri[:, 1]]
+    n = n + v * vertex_normals[tri[:, 2]]
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    keep = n @ _ANTERIOR >= min_cos
+    ii, jj, n = ii[keep], jj[keep], n[keep]
     pos = np.stack([x0 + ii * spacing, y[ii, jj], z0 + jj * spacing], axis=1)
-    return np.stack([ii, jj], axis=1).astype(np.int64), pos, face_normals[face[ii, jj]]
+    return np.stack([ii, jj], axis=1).astype(np.int64), pos, n
 
 
 def anterior_workspace(
@@ -157,12 +167,15 @@ def anterior_workspace(
     p = params or WorkspaceParams()
     v = np.asarray(vertices_mm, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted
+    vn = np.zeros_like(v)
+    for corner in range(3):
+        np.add.at(vn, f[:, corner], fn)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
     lo, hi = v.min(axis=0), v.max(axis=0)
     spacing = math.sqrt((hi[0] - lo[0]) * (hi[2] - lo[2]) / p.n_vertices)
     for _ in range(4):  # the footprint is not a rectangle: refine the spacing
-        grid_ij, pos, normals = _grid(v, f, fn, spacing, p.min_anterior_cos)
+        grid_ij, pos, normals = _grid(v, f, vn, spacing, p.min_anterior_cos)
         if len(pos) == 0:
             raise ValueError("no anterior-facing surface found")
         ratio = len(pos) / p.n_vertices

@@ -19,6 +19,9 @@ __all__ = ["main"]
 COMMAND_MODULES = [
     "service.commands.evaluate",
     "service.commands.serve",
+    "service.commands.ingest",
+    "service.commands.scenarios",
+    "service.commands.phantoms",
 ]
 
 
