@@ -7,6 +7,7 @@ own session so that teardown can reap its worker processes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -65,8 +66,19 @@ class Server:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_path, "ab")  # noqa: SIM115 - owned by the child
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.commands.serve", "--host", "127.0.0.1",
-             "--port", str(self.port), "--data", str(self.data_dir), "--log-level", "warning"],
+            [
+                sys.executable,
+                "-m",
+                "service.commands.serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--data",
+                str(self.data_dir),
+                "--log-level",
+                "warning",
+            ],
             cwd=REPO,
             env=env,
             stdout=log,
@@ -101,10 +113,9 @@ class Server:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        try:  # anything left in the session we started (workers, resource tracker)
+        # anything left in the session we started (workers, resource tracker)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(self.proc.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
         self.proc = None
 
     def client(self, token: str | None = None) -> httpx.Client:
@@ -112,8 +123,9 @@ class Server:
         return httpx.Client(base_url=self.url, headers=headers, timeout=30.0)
 
 
-def sse(client: httpx.Client, path: str, last_event_id: str | None = None,
-        timeout_s: float = 120.0) -> Iterator[dict[str, Any]]:
+def sse(
+    client: httpx.Client, path: str, last_event_id: str | None = None, timeout_s: float = 120.0
+) -> Iterator[dict[str, Any]]:
     """Parse an SSE stream into ``{"id", "event", "data"}`` dicts (``data`` decoded JSON)."""
     headers = {"Last-Event-ID": last_event_id} if last_event_id is not None else {}
     with client.stream("GET", path, headers=headers, timeout=timeout_s) as resp:
@@ -142,8 +154,9 @@ def follow(client: httpx.Client, job_id: str, **kw: Any) -> list[dict[str, Any]]
     return list(sse(client, f"/jobs/{job_id}/events", **kw))
 
 
-def wait_state(client: httpx.Client, job_id: str, states: set[str], timeout_s: float = 60.0
-               ) -> dict[str, Any]:
+def wait_state(
+    client: httpx.Client, job_id: str, states: set[str], timeout_s: float = 60.0
+) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         job = client.get(f"/jobs/{job_id}").json()

@@ -9,6 +9,7 @@ when ``Content-Length`` says so, otherwise as soon as the running count passes i
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,14 +33,19 @@ _MAX_TEXT = 256
 class UploadedPair:
     dir: Path
     files: dict[str, Path] = field(default_factory=dict)
+    filenames: dict[str, str] = field(default_factory=dict)
     fields: dict[str, str] = field(default_factory=dict)
 
 
-def _suffix(filename: str) -> str:
-    lower = filename.lower()
+def _safe_name(filename: str) -> str:
+    """The client's file name reduced to a safe basename that keeps its NIfTI suffix
+    (the pipeline reads the case id, e.g. ``volume-3`` → ``lits-3``, from it)."""
+    base = re.sub(r"[^A-Za-z0-9._-]", "_", filename.replace("\\", "/").rsplit("/", 1)[-1])
+    base = base.lstrip(".")[-128:]
+    lower = base.lower()
     for suffix in _SUFFIXES:
         if lower.endswith(suffix):
-            return suffix
+            return base if len(base) > len(suffix) else f"upload{suffix}"
     raise UploadError(f"file {filename!r}: expected a NIfTI file ending in .nii or .nii.gz")
 
 
@@ -89,8 +95,10 @@ class _Receiver:
             if self._name in self.pair.files:
                 raise UploadError(f"field {self._name!r} given twice")
             filename = options.get(b"filename", b"").decode("utf-8", "replace")
-            path = self.pair.dir / f"{self._name}{_suffix(filename)}"
+            path = self.pair.dir / self._name / _safe_name(filename)
+            path.parent.mkdir()
             self.pair.files[self._name] = path
+            self.pair.filenames[self._name] = filename
             self._out = open(path, "wb")  # noqa: SIM115 - closed in _part_end
         elif self._name not in TEXT_FIELDS:
             raise UploadError(

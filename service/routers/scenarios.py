@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import asyncio
+import shutil
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Request
 from fastapi.responses import FileResponse
 
-from planner.errors import ScenarioNotFound
-from planner.scenario import list_scenarios, read_manifest, scenario_dir
+from planner.errors import AnatomapError, ScenarioNotFound
+from planner.scenario import list_scenarios, read_manifest, scenario_dir, validate_scenario_id
 from service.deps import DispatcherDep, JobStoreDep, SettingsDep
+from service.errors import UploadError
 from service.jobs_service import enqueue, public_job
+from service.jobstore import JobStore
 from service.models import SCENARIO_ID_PATTERN, JobPublic, ScenarioList, ScenarioPublic
-from service.uploads import receive_pair
+from service.uploads import UploadedPair, receive_pair
 
 router = APIRouter(prefix="/scenarios", tags=["scenarios"])
 
@@ -83,22 +87,40 @@ def get_surface(scenario_id: ScenarioId, settings: SettingsDep) -> FileResponse:
 async def upload_scenario(
     request: Request, settings: SettingsDep, store: JobStoreDep, dispatcher: DispatcherDep
 ) -> JobPublic:
-    """Upload a volume + segmentation NIfTI pair; 202 with the ingestion job."""
-    import asyncio
-
-    from service.jobstore import JobStore
-
+    """Upload a volume + segmentation NIfTI pair (fields ``volume``, ``segmentation``,
+    optional ``case_id``); 202 with the ingestion job. The headers are checked before the
+    job is queued (422 with the pipeline's message); the conversion runs in a worker."""
     job_id = JobStore.new_id()
     pair = await receive_pair(
         request, settings.uploads_dir / job_id, max_bytes=settings.max_upload_bytes
     )
-    params = {
-        "upload_dir": str(pair.dir),
-        "volume_name": pair.files["volume"].name,
-        "segmentation_name": pair.files["segmentation"].name,
-        "case_id": pair.fields.get("case_id") or None,
-    }
+    try:
+        case_id = pair.fields.get("case_id") or None
+        if case_id is not None:
+            validate_scenario_id(case_id)
+        await asyncio.to_thread(_check_headers, pair)
+        params = {
+            "upload_dir": str(pair.dir),
+            "volume_name": str(pair.files["volume"].relative_to(pair.dir)),
+            "segmentation_name": str(pair.files["segmentation"].relative_to(pair.dir)),
+            "filenames": pair.filenames,
+            "case_id": case_id,
+        }
+    except BaseException:
+        shutil.rmtree(pair.dir, ignore_errors=True)
+        raise
     job = await asyncio.to_thread(
         enqueue, settings, store, dispatcher, job_id, "ingest", params, cleanup=pair.dir
     )
     return public_job(settings, job)
+
+
+def _check_headers(pair: UploadedPair) -> None:
+    """The pipeline's cheap header checks; its message names the client's file."""
+    from pipeline.validation import check_image
+
+    for name, path in pair.files.items():
+        try:
+            check_image(path)
+        except AnatomapError as exc:
+            raise UploadError(str(exc).replace(str(path), pair.filenames[name])) from exc

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import pytest
 
-from service.testing import TINY_CONFIG, submit
+from service.testing import TINY_CONFIG, Server, seed_store, submit
 
 
-@pytest.fixture
-def server(make_server):
-    return make_server(
-        "limits", ANATOMAP_WORKERS="1", ANATOMAP_MAX_QUEUE="2", ANATOMAP_MAX_UPLOAD_BYTES="4096"
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    data = tmp_path_factory.mktemp("limits")
+    seed_store(data)
+    server = Server(
+        data, ANATOMAP_WORKERS="1", ANATOMAP_MAX_QUEUE="2", ANATOMAP_MAX_UPLOAD_BYTES="4096"
     )
+    yield server.start()
+    server.stop()
 
 
 @pytest.mark.parametrize(
@@ -39,11 +43,12 @@ def server(make_server):
 )
 def test_job_validation(server, body, status) -> None:
     payload = {"scenario_id": "tiny-0-0", "method": "ours", **TINY_CONFIG, **body}
+    before = len(list((server.data_dir / "jobs").iterdir()))
     with server.client() as c:
         resp = c.post("/jobs", json=payload)
         assert resp.status_code == status, resp.text
         assert resp.json()["detail"]
-    assert not any((server.data_dir / "jobs").iterdir())
+    assert len(list((server.data_dir / "jobs").iterdir())) == before
 
 
 def test_ids_and_limits(server) -> None:
