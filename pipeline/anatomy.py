@@ -35,7 +35,8 @@ def resample_nearest(
         Arrays on one grid whose element ``[0, 0, 0]`` is image voxel ``offset``.
     offset : (3,) int
     affine : (4, 4) float — the image's voxel → world RAS+ mm.
-    box_min_mm, box_max_mm : (3,) float — world box to cover.
+    box_min_mm, box_max_mm : (3,) float — world box to cover (the grid starts at the
+        multiple of ``spacing_mm`` at or below ``box_min_mm``).
     spacing_mm : float — output voxel size.
 
     Returns
@@ -43,7 +44,8 @@ def resample_nearest(
     resampled : list of (X, Y, Z) arrays (same dtypes; 0 outside the inputs)
     affine_out : (4, 4) float64 — diagonal, voxel centres at ``box_min + k · spacing``.
     """
-    box_min = np.asarray(box_min_mm, dtype=np.float64)
+    # Anchor the grid at whole multiples of the spacing (world-fixed, not data-fixed).
+    box_min = np.floor(np.asarray(box_min_mm, dtype=np.float64) / spacing_mm) * spacing_mm
     shape = tuple(
         int(np.ceil((hi - lo) / spacing_mm)) + 1
         for lo, hi in zip(box_min, np.asarray(box_max_mm, dtype=np.float64), strict=True)
@@ -107,6 +109,7 @@ def evaluation_region(
     """
     lo = truth.affine[:3, 3]
     hi = lo + (np.array(truth.labels.shape) - 1) * np.diag(truth.affine)[:3]
+    lo = np.floor(lo / eval_spacing_mm) * eval_spacing_mm  # a world-anchored lattice
     lat = lattice_points(lo, hi, eval_spacing_mm)
     lab = truth.lookup(lat)
     lat = lat[lab >= LABEL_ORGAN]

@@ -229,7 +229,21 @@ def build_scenario(
                 }
             )
             continue
-        pts = sample_points(ids, t_aff, comp, params.points_per_tumor, seed=rng)
+
+        def accept(p: np.ndarray, comp: int = comp) -> np.ndarray:
+            # In the (world-aligned) scenario truth too, and in this component there.
+            ijk = np.rint((p - t_aff[:3, 3]) / s).astype(np.int64)
+            inside = np.all((ijk >= 0) & (ijk < np.array(ids.shape)), axis=1)
+            ok = np.zeros(len(p), dtype=bool)
+            ok[inside] = ids[tuple(ijk[inside].T)] == comp
+            return ok
+
+        try:
+            pts = sample_points(
+                comps.voxels(comp), affine, params.points_per_tumor, seed=rng, accept=accept
+            )
+        except ValueError:  # too thin to hold points on both grids: use the resampled one
+            pts = sample_points(np.argwhere(ids == comp), t_aff, params.points_per_tumor, seed=rng)
         reach = float(in_reach(pts, ws.positions_mm, ws.normals, cone).mean())
         if reach == 0.0:
             skipped.append(

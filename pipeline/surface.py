@@ -80,14 +80,14 @@ def liver_mask(labels: NDArray[np.integer], affine: NDArray[np.floating]) -> Liv
         sizes = np.bincount(comp.ravel())
         sizes[0] = 0
         crop = comp == int(np.argmax(sizes))
+    dropped = total - int(crop.sum())
     crop = ndimage.binary_fill_holes(crop)
     # Re-crop to the kept component.
     nz = [np.flatnonzero(crop.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
     lo2 = np.array([n[0] for n in nz], dtype=np.int64)
     hi2 = np.array([n[-1] + 1 for n in nz], dtype=np.int64)
     crop = np.ascontiguousarray(crop[lo2[0] : hi2[0], lo2[1] : hi2[1], lo2[2] : hi2[2]])
-    kept = int(crop.sum())
-    return LiverMask(crop, lo + lo2, np.asarray(affine, np.float64), max(0, total - kept))
+    return LiverMask(crop, lo + lo2, np.asarray(affine, np.float64), dropped)
 
 
 @dataclass(frozen=True, eq=False)

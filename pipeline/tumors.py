@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,35 +96,52 @@ def tumor_components(
 
 
 def sample_points(
-    ids: NDArray[np.integer],
+    voxels_ijk: NDArray[np.integer],
     affine: NDArray[np.floating],
-    comp: int,
     n_points: int,
     *,
     seed: int | np.random.Generator,
+    accept: Callable[[NDArray[np.float64]], NDArray[np.bool_]] | None = None,
+    max_rounds: int = 100,
 ) -> NDArray[np.float64]:
-    """``n_points`` points uniformly inside the voxels of component ``comp``.
+    """``n_points`` points uniformly inside a set of voxels (one tumor component).
 
-    A random voxel of the component is drawn (each voxel has the same volume), then a
-    uniform offset strictly inside it, so the nearest-voxel lookup of every point returns
-    that voxel.
+    A random voxel is drawn (all voxels have the same volume), then a uniform offset
+    strictly inside it, so every point lies in the component. ``accept`` (optional)
+    rejects points, e.g. those a resampled ground truth does not label as tumor.
 
     Parameters
     ----------
-    ids : (I, J, K) int — component id per voxel.
-    affine : (4, 4) float — voxel → world of ``ids``.
-    comp : int
+    voxels_ijk : (N, 3) int — voxel indices of the component.
+    affine : (4, 4) float — voxel → world RAS+ mm.
     n_points : int
     seed : int or Generator
+    accept : callable (P, 3) world mm → (P,) bool, optional
+    max_rounds : int — rejection rounds before giving up.
 
     Returns
     -------
     (n_points, 3) float64 world RAS+ mm.
+
+    Raises
+    ------
+    ValueError
+        When the component is empty or ``accept`` leaves too few points.
     """
     rng = np.random.default_rng(seed)
-    vox = np.argwhere(ids == comp)
+    vox = np.asarray(voxels_ijk)
     if len(vox) == 0:
-        raise ValueError(f"component {comp} has no voxels")
-    pick = vox[rng.integers(len(vox), size=n_points)]
-    ijk = pick + rng.uniform(-0.499, 0.499, size=(n_points, 3))
-    return np.asarray(apply_affine(affine, ijk), dtype=np.float64)
+        raise ValueError("the component has no voxels")
+    out: list[NDArray[np.float64]] = []
+    have = 0
+    for _ in range(max_rounds):
+        pick = vox[rng.integers(len(vox), size=n_points)]
+        ijk = pick + rng.uniform(-0.499, 0.499, size=(n_points, 3))
+        pts = np.asarray(apply_affine(affine, ijk), dtype=np.float64)
+        if accept is not None:
+            pts = pts[accept(pts)]
+        out.append(pts)
+        have += len(pts)
+        if have >= n_points:
+            return np.concatenate(out)[:n_points]
+    raise ValueError(f"only {have} of {n_points} points passed the acceptance test")

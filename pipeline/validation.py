@@ -78,7 +78,7 @@ def _open(path: Path) -> nib.Nifti1Image:
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     try:
-        img = nib.load(path)
+        img = nib.load(path, mmap=False)  # never map: the file may change under us
     except (*_READ_ERRORS, nib.filebasedimages.ImageFileError) as exc:
         raise InputError(f"{path}: not a readable NIfTI file ({exc})") from exc
     if not isinstance(img, nib.Nifti1Image | nib.Nifti2Image):
