@@ -27,7 +27,7 @@ from service.eventlog import append_event, is_terminal, read_events, repair
 from service.jobfiles import JobFiles
 from service.jobstore import Job, JobStore
 from service.settings import Settings
-from service.worker import init_worker, run_job
+from service.worker import init_worker, run_job, warm
 
 __all__ = ["Dispatcher", "recover"]
 
@@ -129,6 +129,9 @@ class Dispatcher:
         if any(counts.values()):
             log.warning("recovered jobs after restart: %s", counts)
         self._executor = await asyncio.to_thread(self._make_executor)
+        if isinstance(self._executor, ProcessPoolExecutor):
+            for _ in range(self.settings.workers):  # spawn and import ahead of the first job
+                self._executor.submit(warm)
         self._task = asyncio.create_task(self._loop(), name="anatomap-dispatcher")
 
     async def stop(self) -> None:

@@ -71,7 +71,10 @@ class EventTail:
         self.finished = False
 
     def poll(self) -> list[tuple[int, dict[str, Any]]]:
+        """New complete events (cheap when there are none: one ``stat``)."""
         try:
+            if os.stat(self.path).st_size <= self._offset:
+                return []
             with open(self.path, "rb") as f:
                 f.seek(self._offset)
                 data = f.read()

@@ -17,7 +17,7 @@ from service.mcaplog import size_path
 
 __all__ = ["mcap_tail", "sse_events"]
 
-_DB_CHECK_EVERY_S = 1.0
+_DB_CHECK_EVERY_S = 2.0
 _CHUNK = 1 << 20
 
 
@@ -30,7 +30,7 @@ async def sse_events(
     tail = EventTail(files.events, after)
     idle_s = 0.0
     while True:
-        events = await asyncio.to_thread(tail.poll)
+        events = tail.poll()  # a stat, plus a small read when the log grew
         for event_id, event in events:
             yield ServerSentEvent(
                 raw_data=json.dumps(event, separators=(",", ":")),

@@ -16,13 +16,14 @@ import shutil
 import signal
 import sys
 import traceback
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
 from service.eventlog import append_event
 from service.jobfiles import JobFiles, write_json_atomic
 
-__all__ = ["init_worker", "run_job"]
+__all__ = ["init_worker", "run_job", "warm"]
 
 Outcome = dict[str, Any]
 
@@ -37,6 +38,15 @@ def init_worker() -> None:
         except OSError:
             pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def warm() -> int:
+    """Import what a job needs, so the first job does not pay for it (returns the pid)."""
+    import importlib
+
+    for module in ("planner.episode", "planner.scenario", "service.mcaplog"):
+        importlib.import_module(module)
+    return os.getpid()
 
 
 class _Stop(Exception):
@@ -93,7 +103,7 @@ def _checker(files: JobFiles, attempt: int) -> Any:
 def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
     from planner.config import EpisodeConfig
     from planner.episode import EpisodeCancelled, run_episode
-    from planner.scenario import load_scenario, scenario_dir
+    from planner.scenario import scenario_dir
     from service.mcaplog import McapLog
 
     params = spec["params"]
@@ -101,7 +111,7 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
     should_stop = _checker(files, attempt)
     if (state := should_stop()) is not None:
         raise _Stop(state)
-    scenario = load_scenario(scenario_dir(spec["store_dir"], params["scenario_id"]))
+    scenario = _load(scenario_dir(spec["store_dir"], params["scenario_id"]))
     config = EpisodeConfig.from_dict(params.get("config") or {})
     mcap_path = files.mcap_attempt(attempt)
     log = McapLog(mcap_path)
@@ -150,6 +160,25 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
     data = _plain(result.to_dict())
     write_json_atomic(files.result, data)
     return {"state": "succeeded", "error": None, "summary": summarize(data)}
+
+
+_SCENARIOS: OrderedDict[tuple[str, str], Any] = OrderedDict()
+
+
+def _load(directory: Path) -> Any:
+    """Load a scenario, reusing this process's copy while its content hash is unchanged
+    (the planner caches sensing geometry per scenario object, so repeats are fast)."""
+    from planner.scenario import load_scenario, read_manifest
+
+    key = (str(directory), str(read_manifest(directory).get("content_sha256")))
+    if key in _SCENARIOS:
+        _SCENARIOS.move_to_end(key)
+        return _SCENARIOS[key]
+    scenario = load_scenario(directory)
+    _SCENARIOS[key] = scenario
+    while len(_SCENARIOS) > 3:
+        _SCENARIOS.popitem(last=False)
+    return scenario
 
 
 def summarize(result: dict[str, Any]) -> dict[str, Any]:

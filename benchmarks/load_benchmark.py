@@ -1,0 +1,170 @@
+"""Load benchmark of the REST service (not a timed test).
+
+Starts a real ``anatomap serve`` on 127.0.0.1 with a tiny scenario, then ``--clients``
+concurrent clients submit ``--jobs`` sensing jobs between them and each follows its
+jobs' Server-Sent Events to the end. A 429 (queue full) is the designed back-pressure:
+the client waits ``Retry-After`` and resubmits; anything else is an error.
+
+Reported: submit latency p50/p99 (accepted submissions, ms), SSE lag p50/p99/max (ms,
+receive time minus the event's write time ``t``, only for events written after the
+client connected, so replays do not count), completion counts per final state, 429
+count, other errors, wall time. The last line of output is the JSON summary.
+
+    python benchmarks/load_benchmark.py [--clients 20] [--jobs 200] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.testing import TINY_CONFIG, Server, seed_store
+
+QUICK = {**TINY_CONFIG, "stop": {"max_iterations": 3}}
+
+
+def pct(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
+
+
+class Stats:
+    def __init__(self) -> None:
+        self.submit_ms: list[float] = []
+        self.lag_ms: list[float] = []
+        self.final: Counter[str] = Counter()
+        self.throttled = 0
+        self.errors: list[str] = []
+
+
+async def follow(client: httpx.AsyncClient, job_id: str, stats: Stats) -> None:
+    opened = time.time()
+    last_id: str | None = None
+    for _ in range(5):  # resume with Last-Event-ID if the connection drops
+        headers = {"Last-Event-ID": last_id} if last_id else {}
+        try:
+            async with client.stream("GET", f"/jobs/{job_id}/events", headers=headers) as r:
+                if r.status_code != 200:
+                    stats.errors.append(f"events {r.status_code}")
+                    return
+                async for line in r.aiter_lines():
+                    if line.startswith("id:"):
+                        last_id = line[3:].strip()
+                    if not line.startswith("data:"):
+                        continue
+                    now = time.time()
+                    event = json.loads(line[5:])
+                    if event.get("t", 0) >= opened:
+                        stats.lag_ms.append((now - event["t"]) * 1e3)
+                    if event.get("type") == "state" and event.get("state") in (
+                        "succeeded",
+                        "failed",
+                        "cancelled",
+                    ):
+                        stats.final[event["state"]] += 1
+                        return
+        except httpx.HTTPError as exc:
+            stats.errors.append(f"events: {type(exc).__name__}")
+    stats.errors.append(f"events for {job_id} never ended")
+
+
+async def client_task(base: str, scenario: str, n_jobs: int, k: int, stats: Stats) -> None:
+    timeout = httpx.Timeout(30.0, read=600.0)
+    limits = httpx.Limits(max_connections=n_jobs + 2)
+    async with httpx.AsyncClient(base_url=base, timeout=timeout, limits=limits) as client:
+        followers = []
+        for i in range(n_jobs):
+            body = {"scenario_id": scenario, "method": "ours", "seed": k * 1000 + i, **QUICK}
+            while True:
+                t0 = time.perf_counter()
+                try:
+                    resp = await client.post("/jobs", json=body)
+                except httpx.HTTPError as exc:
+                    stats.errors.append(f"submit: {type(exc).__name__}")
+                    break
+                if resp.status_code == 202:
+                    stats.submit_ms.append((time.perf_counter() - t0) * 1e3)
+                    followers.append(asyncio.create_task(follow(client, resp.json()["id"], stats)))
+                    break
+                if resp.status_code == 429:
+                    stats.throttled += 1
+                    await asyncio.sleep(float(resp.headers.get("Retry-After", "1")))
+                    continue
+                stats.errors.append(f"submit {resp.status_code}: {resp.text[:200]}")
+                break
+        await asyncio.gather(*followers)
+
+
+async def run(base: str, scenario: str, clients: int, jobs: int) -> tuple[Stats, float]:
+    stats = Stats()
+    per = [jobs // clients + (1 if k < jobs % clients else 0) for k in range(clients)]
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client_task(base, scenario, n, k, stats) for k, n in enumerate(per)))
+    return stats, time.perf_counter() - t0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clients", type=int, default=20)
+    parser.add_argument("--jobs", type=int, default=200)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--max-queue", type=int, default=64)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="anatomap-load-") as tmp:
+        data = Path(tmp) / "data"
+        (scenario,) = seed_store(data)
+        server = Server(
+            data, ANATOMAP_WORKERS=str(args.workers), ANATOMAP_MAX_QUEUE=str(args.max_queue)
+        ).start()
+        try:
+            stats, wall = asyncio.run(run(server.url, scenario, args.clients, args.jobs))
+            with server.client() as c:
+                states = Counter(
+                    j["state"] for j in c.get("/jobs", params={"limit": 1000}).json()["jobs"]
+                )
+        finally:
+            server.stop()
+    summary: dict[str, Any] = {
+        "clients": args.clients,
+        "jobs": args.jobs,
+        "workers": args.workers,
+        "max_queue": args.max_queue,
+        "accepted": len(stats.submit_ms),
+        "submit_ms_p50": pct(stats.submit_ms, 50),
+        "submit_ms_p99": pct(stats.submit_ms, 99),
+        "sse_lag_ms_p50": pct(stats.lag_ms, 50),
+        "sse_lag_ms_p99": pct(stats.lag_ms, 99),
+        "sse_lag_ms_max": max(stats.lag_ms) if stats.lag_ms else None,
+        "sse_live_events": len(stats.lag_ms),
+        "completed_via_sse": dict(stats.final),
+        "server_job_states": dict(states),
+        "throttled_429": stats.throttled,
+        "other_errors": len(stats.errors),
+        "error_samples": stats.errors[:5],
+        "wall_s": round(wall, 2),
+        "jobs_per_s": round(len(stats.submit_ms) / wall, 2),
+    }
+    if stats.submit_ms:
+        summary["submit_ms_mean"] = round(statistics.fmean(stats.submit_ms), 2)
+    for key, value in summary.items():
+        print(f"{key:>20}: {value}")
+    print(json.dumps(summary))
+    return 0 if not stats.errors and len(stats.submit_ms) == args.jobs else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
