@@ -29,13 +29,27 @@ def _job(job_id: JobId, store: JobStoreDep) -> Job:
 
 JobDep = Annotated[Job, Depends(_job)]
 _404: dict[int | str, dict[str, Any]] = {404: {"description": "no such job"}}
+_JOB_LINKS = {
+    name: {"operationId": op, "parameters": {"job_id": "$response.body#/id"}}
+    for name, op in (
+        ("GetJob", "read_job"),
+        ("CancelJob", "cancel_job"),
+        ("JobEvents", "job_events"),
+        ("JobResult", "job_result"),
+        ("JobLog", "job_log"),
+    )
+}
 
 
 @router.post(
     "",
     status_code=202,
     response_model=JobPublic,
-    responses={404: {"description": "unknown scenario"}, 429: {"description": "queue full"}},
+    responses={
+        202: {"description": "accepted: the job is on disk", "links": _JOB_LINKS},
+        404: {"description": "unknown scenario"},
+        429: {"description": "queue full"},
+    },
 )
 def create_job(
     body: JobCreate, settings: SettingsDep, store: JobStoreDep, dispatcher: DispatcherDep

@@ -53,7 +53,18 @@ def _public(manifest: dict[str, Any]) -> ScenarioPublic:
     )
 
 
-@router.get("", response_model=ScenarioList)
+_FIRST = "$response.body#/scenarios/0/id"
+_SCENARIO_LINKS = {
+    "GetScenario": {"operationId": "get_scenario", "parameters": {"scenario_id": _FIRST}},
+    "GetSurface": {"operationId": "get_surface", "parameters": {"scenario_id": _FIRST}},
+    "CreateJob": {
+        "operationId": "create_job",
+        "requestBody": {"scenario_id": _FIRST, "method": "ours", "seed": 1},
+    },
+}
+
+
+@router.get("", response_model=ScenarioList, responses={200: {"links": _SCENARIO_LINKS}})
 def get_scenarios(settings: SettingsDep) -> ScenarioList:
     return ScenarioList(scenarios=[_public(m) for m in list_scenarios(settings.scenario_store)])
 
@@ -82,7 +93,18 @@ def get_surface(scenario_id: ScenarioId, settings: SettingsDep) -> FileResponse:
     status_code=202,
     response_model=JobPublic,
     openapi_extra=_UPLOAD_BODY,
-    responses={413: {"description": "upload too large"}, 429: {"description": "queue full"}},
+    responses={
+        202: {
+            "links": {
+                "GetJob": {
+                    "operationId": "read_job",
+                    "parameters": {"job_id": "$response.body#/id"},
+                }
+            }
+        },
+        413: {"description": "upload too large"},
+        429: {"description": "queue full"},
+    },
 )
 async def upload_scenario(
     request: Request, settings: SettingsDep, store: JobStoreDep, dispatcher: DispatcherDep
