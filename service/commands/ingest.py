@@ -101,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(report.table())
         print(f"store: {store}")
+        for o in report.failed:
+            print(f"{o.case_id}: {o.error}")
         if report.failed:
             print(f"failure reports: {store}/_ingest/failures/")
     return 0 if report.ok else 1
