@@ -59,7 +59,7 @@ def main() -> int:
                 *extra,
             ]
             print("$", " ".join(cmd), flush=True)
-            status = subprocess.call(cmd)
+            status = subprocess.call(cmd, cwd=tmp)  # its example database stays in tmp
         finally:
             server.stop()
             log = (data / "server.log").read_text() if (data / "server.log").exists() else ""
