@@ -25,7 +25,7 @@ from pipeline.discovery import Case, explicit_case
 from pipeline.ingest import IngestParams, ingest_pair
 from planner.errors import AnatomapError
 
-__all__ = ["BatchReport", "CaseOutcome", "ingest_many", "run_case"]
+__all__ = ["BatchReport", "CaseOutcome", "ingest_many", "run_case", "sweep_stale_temp"]
 
 REPORT_DIR = "_ingest"
 
@@ -147,6 +147,25 @@ def run_case(case: Case, store: str, params: IngestParams | None = None) -> Case
     )
 
 
+def sweep_stale_temp(store: Path, *, older_than_s: float = 600.0) -> list[str]:
+    """Remove temporary scenario folders a killed writer left behind; return their names.
+
+    :func:`planner.scenario.save_scenario` writes into ``.tmp-*`` and renames; a kill in
+    between leaves the folder (never visible as a scenario). Only folders untouched for
+    ``older_than_s`` are removed, so a concurrent writer is never disturbed.
+    """
+    import shutil
+
+    removed = []
+    now = time.time()
+    for d in store.iterdir() if store.is_dir() else ():
+        stale = now - d.stat().st_mtime > older_than_s
+        if d.is_dir() and d.name.startswith((".tmp-", ".trash-")) and stale:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d.name)
+    return removed
+
+
 def _as_case(item: Case | tuple[Any, Any]) -> Case:
     if isinstance(item, Case):
         return item
@@ -186,6 +205,7 @@ def ingest_many(
     todo: Sequence[Case] = [_as_case(c) for c in cases]
     store = Path(store)
     store.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temp(store)
     t0 = time.perf_counter()
     own = executor is None
     if executor is None:

@@ -103,6 +103,17 @@ def test_resume_after_kill(lits_dir: Path, tmp_path: Path) -> None:
     assert len(list(store.glob("lits-*/scenario.json"))) == 3
 
 
+def test_stale_temp_folders_swept(tmp_path: Path) -> None:
+    from pipeline.batch import sweep_stale_temp
+
+    old, fresh = tmp_path / ".tmp-lits-0-abc", tmp_path / ".tmp-lits-1-def"
+    old.mkdir()
+    fresh.mkdir()
+    os.utime(old, (time.time() - 3600, time.time() - 3600))
+    assert sweep_stale_temp(tmp_path) == [old.name]
+    assert fresh.exists() and not old.exists()
+
+
 def test_exit_status_nonzero_on_failure(lits_dir: Path, tmp_path: Path) -> None:
     from service.commands.ingest import main
 
