@@ -135,10 +135,19 @@ class Dispatcher:
         self._task = asyncio.create_task(self._loop(), name="anatomap-dispatcher")
 
     async def stop(self) -> None:
+        """Graceful shutdown: stop dispatching, put running jobs back in the queue (this
+        does not count as an attempt), and stop the local workers instead of waiting."""
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
+        running = list(self._running)
+        self._running.clear()
+        for job_id in running:
+            await asyncio.to_thread(self._requeue_on_shutdown, job_id)
+        if isinstance(self._executor, ProcessPoolExecutor):
+            for process in list(getattr(self._executor, "_processes", {}).values()):
+                process.terminate()
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
         if self._client is not None:
@@ -225,6 +234,13 @@ class Dispatcher:
         finally:
             self._running.pop(job.id, None)
             self._wakeup.set()
+
+    def _requeue_on_shutdown(self, job_id: str) -> None:
+        files = JobFiles.of(self.settings.jobs_dir, job_id)
+        files.attempt_file.write_text("0")  # a worker still running abandons the attempt
+        reason = "the server shut down while the job was running; re-queued"
+        append_event(files.events, {"type": "state", "state": "queued", "reason": reason})
+        self.store.requeue(job_id, refund_attempt=True)
 
     def _after_crash(self, job: Job, reason: str) -> None:
         current = self.store.get(job.id)

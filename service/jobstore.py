@@ -187,10 +187,15 @@ class JobStore:
         with self._transaction() as db:
             db.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,))
 
-    def requeue(self, job_id: str) -> None:
+    def requeue(self, job_id: str, *, refund_attempt: bool = False) -> None:
+        """Put a running job back in the queue (``refund_attempt``: the interrupted run
+        does not count towards ``max_attempts``, as on a graceful shutdown)."""
+        refund = 1 if refund_attempt else 0
         with self._transaction() as db:
             db.execute(
-                "UPDATE jobs SET state = 'queued', started_at = NULL WHERE id = ?", (job_id,)
+                "UPDATE jobs SET state = 'queued', started_at = NULL, "
+                "attempts = MAX(attempts - ?, 0) WHERE id = ? AND state = 'running'",
+                (refund, job_id),
             )
 
     def count(self, state: str) -> int:

@@ -77,3 +77,20 @@ def follow_until_iteration(c, job_id):
     for event in sse(c, f"/jobs/{job_id}/events"):
         if event["event"] == "iteration":
             yield event
+
+
+def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None:
+    server: Server = make_server("graceful", ANATOMAP_WORKERS="1")
+    with server.client() as c:
+        job_id = submit(c, "tiny-0-0", seed=8, **LONG).json()["id"]
+        for _ in follow_until_iteration(c, job_id):
+            break
+    t0 = time.monotonic()
+    server.stop()  # SIGTERM: must not wait for the job to finish
+    assert time.monotonic() - t0 < 10
+    server.start()
+    with server.client() as c:
+        final = wait_state(c, job_id, {"succeeded", "failed"}, timeout_s=90)
+        assert final["state"] == "succeeded" and final["attempts"] == 1, final
+        states = [e["data"]["state"] for e in follow(c, job_id) if e["event"] == "state"]
+        assert states == ["queued", "running", "queued", "running", "succeeded"]
