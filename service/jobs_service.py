@@ -22,6 +22,7 @@ from service.settings import Settings
 __all__ = ["cancel", "enqueue", "get_job", "public_job", "sense_params"]
 
 _MIN_LATTICE_MM = 0.5
+_INTERNAL_PARAMS = frozenset({"upload_dir", "volume_name", "segmentation_name"})
 
 
 def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
@@ -159,7 +160,7 @@ def public_job(settings: Settings, job: Job) -> JobPublic:
         id=job.id,
         kind=job.kind,  # type: ignore[arg-type]
         state=job.state,  # type: ignore[arg-type]
-        params=job.params,
+        params={k: v for k, v in job.params.items() if k not in _INTERNAL_PARAMS},
         created_at=job.created_at,
         started_at=started,
         finished_at=finished,

@@ -28,7 +28,9 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import uvicorn
+    from pydantic import ValidationError
 
+    from planner.errors import ConfigError
     from service.app import create_app
     from service.settings import Settings
 
@@ -37,7 +39,14 @@ def run(args: argparse.Namespace) -> int:
         overrides["data_dir"] = args.data
     if args.workers:
         overrides["workers"] = args.workers
-    settings = Settings(**overrides)
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"ANATOMAP_{'_'.join(str(p) for p in e['loc']).upper()}: {e['msg']}"
+            for e in exc.errors()
+        )
+        raise ConfigError(f"invalid settings: {problems}") from exc
     app = create_app(settings)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
     return 0
@@ -48,7 +57,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="anatomap-serve")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["serve", *(argv if argv is not None else sys.argv[1:])])
-    return int(args.func(args))
+    from planner.errors import AnatomapError
+
+    try:
+        return int(args.func(args))
+    except AnatomapError as exc:
+        print(f"anatomap serve: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ def test_kill9_while_running_then_restart(make_server, tmp_path) -> None:
     with server.client() as c:
         running = submit(c, "tiny-0-0", seed=5, **LONG).json()["id"]
         queued = [submit(c, "tiny-0-0", seed=s).json()["id"] for s in (6, 7)]
-        for event in follow_until_iteration(c, running):
+        for _event in follow_until_iteration(c, running):
             break
         assert c.get(f"/jobs/{running}").json()["state"] == "running"
     assert server.proc is not None
@@ -66,7 +66,9 @@ def test_kill9_while_running_then_restart(make_server, tmp_path) -> None:
             assert wait_state(c, job_id, {"succeeded"}, timeout_s=90)["state"] == "succeeded"
         if final["state"] == "succeeded":
             result = c.get(f"/jobs/{running}/result").json()
-            iterations = [e for e in events if e["event"] == "iteration" and e["data"]["attempt"] == 2]
+            iterations = [
+                e for e in events if e["event"] == "iteration" and e["data"]["attempt"] == 2
+            ]
             assert result["iterations"] == len(iterations)
             assert c.get(f"/jobs/{running}/log.mcap").status_code == 200
 

@@ -99,8 +99,12 @@ def _records(data: bytes) -> list[object]:
 def test_live_log_and_cancel(make_server) -> None:
     server = make_server()
     with server.client() as c:
-        resp = submit(c, "tiny-0-0", stop={"detection_target": 1.0, "max_iterations": 400,
-                                            "max_length_mm": 100000.0}, seed=1)
+        resp = submit(
+            c,
+            "tiny-0-0",
+            stop={"detection_target": 1.0, "max_iterations": 400, "max_length_mm": 100000.0},
+            seed=1,
+        )
         job_id = resp.json()["id"]
         stream = sse(c, f"/jobs/{job_id}/events")
         for event in stream:
@@ -137,8 +141,11 @@ def test_live_log_and_cancel(make_server) -> None:
 def test_queued_job_cancels_at_once(make_server) -> None:
     server = make_server(ANATOMAP_WORKERS="1")
     with server.client() as c:
-        long = submit(c, "tiny-0-0", stop={"detection_target": 1.0, "max_iterations": 400,
-                                            "max_length_mm": 100000.0}).json()["id"]
+        long = submit(
+            c,
+            "tiny-0-0",
+            stop={"detection_target": 1.0, "max_iterations": 400, "max_length_mm": 100000.0},
+        ).json()["id"]
         queued = submit(c, "tiny-0-0").json()["id"]
         resp = c.delete(f"/jobs/{queued}")
         assert resp.status_code == 200 and resp.json()["state"] == "cancelled"

@@ -7,7 +7,7 @@ from service.testing import follow, submit, wait_state
 
 
 def test_upload_ingest_then_sense(make_server, tmp_path) -> None:
-    (volume, segmentation), = write_phantoms(tmp_path / "phantoms", 1, 4)
+    ((volume, segmentation),) = write_phantoms(tmp_path / "phantoms", 1, 4)
     server = make_server("ingest")
     with server.client() as c:
         files = {

@@ -76,11 +76,14 @@ def test_ids_and_limits(server) -> None:
 
         def chunks():
             for _ in range(10):
-                yield b"--b\r\nContent-Disposition: form-data; name=\"volume\"; filename=\"v.nii\"\r\n"
+                yield b'--b\r\nContent-Disposition: form-data; name="volume"; filename="v.nii"\r\n'
                 yield b"\r\n" + b"\0" * 1000 + b"\r\n"
 
-        resp = c.post("/scenarios", content=chunks(),
-                      headers={"Content-Type": "multipart/form-data; boundary=b"})
+        resp = c.post(
+            "/scenarios",
+            content=chunks(),
+            headers={"Content-Type": "multipart/form-data; boundary=b"},
+        )
         assert resp.status_code == 413
         assert c.post("/scenarios", content=b"not multipart").status_code == 422
         small = {"volume": ("v.txt", b"x"), "segmentation": ("s.nii", b"y")}

@@ -1,0 +1,64 @@
+"""Fast checks of the service's building blocks (no server)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.eventlog import EventTail, append_event, read_events, repair
+from service.jobstore import JobStore, QueueFull
+from service.mcaplog import quaternion_x_to
+from service.settings import Settings
+
+
+def test_event_log_ignores_and_repairs_a_torn_line(tmp_path) -> None:
+    path = tmp_path / "events.jsonl"
+    append_event(path, {"type": "state", "state": "queued"})
+    append_event(path, {"type": "iteration", "iteration": 1})
+    with open(path, "ab") as f:
+        f.write(b'{"type": "iter')  # a crash mid-write
+    assert [e["type"] for _, e in read_events(path)] == ["state", "iteration"]
+    repair(path)
+    append_event(path, {"type": "state", "state": "succeeded"})
+    tail = EventTail(path, after=0)
+    events = tail.poll()
+    assert [i for i, _ in events] == [1, 2] and tail.finished
+    assert tail.poll() == []
+
+
+def test_job_store_queue_limit_and_claim_order(tmp_path) -> None:
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    ids = [store.new_id() for _ in range(3)]
+    for job_id in ids[:2]:
+        store.create(job_id, "sense", {"n": 1}, max_queue=2)
+    with pytest.raises(QueueFull):
+        store.create(ids[2], "sense", {}, max_queue=2)
+    first = store.claim_next()
+    assert first is not None and first.id == ids[0] and first.attempts == 1
+    assert store.cancel_queued(ids[1]) and not store.cancel_queued(ids[0])
+    assert store.claim_next() is None
+    store.requeue(ids[0], refund_attempt=True)
+    again = store.claim_next()
+    assert again is not None and again.attempts == 1
+    assert store.finish(ids[0], "succeeded", summary={"ok": True})
+    assert not store.finish(ids[0], "failed")
+    job = store.get(ids[0])
+    assert job is not None and job.state == "succeeded" and job.summary == {"ok": True}
+
+
+@pytest.mark.parametrize("d", [(1, 0, 0), (0, 1, 0), (0, 0, -1), (-1, 0, 0), (0.3, -0.5, 0.8)])
+def test_quaternion_turns_x_onto_the_direction(d) -> None:
+    x, y, z, w = quaternion_x_to(np.array(d, dtype=float))
+    v = np.array([x, y, z])
+    e = np.array([1.0, 0.0, 0.0])
+    rotated = e + 2 * w * np.cross(v, e) + 2 * np.cross(v, np.cross(v, e))
+    assert np.allclose(rotated, np.array(d) / np.linalg.norm(d), atol=1e-9)
+    assert np.isclose(x * x + y * y + z * z + w * w, 1.0)
+
+
+def test_settings_from_environment(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv("ANATOMAP_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("ANATOMAP_API_TOKENS", " a, b ,,")
+    s = Settings()
+    assert s.tokens == ("a", "b")
+    assert s.database == tmp_path / "jobs.sqlite3" and s.scenario_store == tmp_path / "scenarios"
