@@ -61,15 +61,18 @@ class MapConfig:
         Variational EM sweeps per update (Jaakkola–Jordan bound).
     lattice_mm : float
         Spacing of the observation/query lattice the sensor samples and EI is evaluated on.
+    cg_rtol : float
+        Relative residual at which the coupled update's conjugate gradients stop.
     """
 
     hinges: tuple[int, int, int] = (17, 17, 12)
     length_scale_factor: float = 0.8
-    truncate: float = 2.5
+    truncate: float = 2.0
     prior_variance: float = 10.0
     update: Literal["coupled", "diagonal"] = "coupled"
     em_iterations: int = 2
-    lattice_mm: float = 3.0
+    lattice_mm: float = 4.0
+    cg_rtol: float = 1e-4
 
     def __post_init__(self) -> None:
         if len(self.hinges) != 3 or any(int(h) < 2 for h in self.hinges):
@@ -79,6 +82,7 @@ class MapConfig:
         _positive("map.truncate", self.truncate)
         _positive("map.prior_variance", self.prior_variance)
         _positive("map.lattice_mm", self.lattice_mm)
+        _positive("map.cg_rtol", self.cg_rtol)
         if self.update not in ("coupled", "diagonal"):
             raise ConfigError(f"map.update must be 'coupled' or 'diagonal', got {self.update!r}")
         if not isinstance(self.em_iterations, int) or self.em_iterations < 1:

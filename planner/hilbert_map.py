@@ -149,7 +149,7 @@ class HilbertMap:
                 prec = (p0 + 2.0 * (phi.T @ sparse.diags(lam) @ phi)).tocsr()
                 diag = prec.diagonal()
                 m_inv = sparse.diags(1.0 / diag)
-                mean, _ = cg(prec, b0 + rhs_data, x0=mean, rtol=1e-6, maxiter=200, M=m_inv)
+                mean, _ = cg(prec, b0 + rhs_data, x0=mean, rtol=self.config.cg_rtol, maxiter=500, M=m_inv)
                 self._diag = diag
                 self.precision = prec
         self.mean = np.asarray(mean, dtype=np.float64)

@@ -122,3 +122,89 @@ class Cone:
         c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
         data = np.ones(len(r), dtype=bool)
         return sparse.csr_matrix((data, (r, c)), shape=(len(apexes_mm), len(points_mm)))
+
+
+_OFFSETS: dict[tuple[float, float], NDArray[np.int64]] = {}
+
+
+@dataclass(frozen=True, eq=False)
+class LatticeIndex:
+    """A regular lattice with a subset of its cells numbered (the query points).
+
+    Attributes
+    ----------
+    origin_mm : (3,) float — world position of cell (0, 0, 0).
+    spacing_mm : float — lattice spacing.
+    ids : (X, Y, Z) int64 — id of the point in each cell, -1 where there is none.
+    """
+
+    origin_mm: NDArray[np.float64]
+    spacing_mm: float
+    ids: NDArray[np.int64]
+
+    def _ball_offsets(self, radius_mm: float) -> NDArray[np.int64]:
+        key = round(radius_mm, 6)
+        cached = _OFFSETS.get((key, self.spacing_mm))
+        if cached is not None:
+            return cached
+        r = int(np.ceil(radius_mm / self.spacing_mm)) + 1
+        g = np.arange(-r, r + 1)
+        off = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+        keep = np.linalg.norm(off, axis=1) * self.spacing_mm <= radius_mm + self.spacing_mm
+        _OFFSETS[(key, self.spacing_mm)] = off[keep]
+        return off[keep]
+
+    def cone_points(
+        self,
+        cone: Cone,
+        apexes_mm: NDArray[np.floating],
+        axes: NDArray[np.floating],
+        *,
+        batch: int = 32,
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Lattice points inside the cone of each pose (exact test), vectorised.
+
+        Returns
+        -------
+        pose : (K,) int64 — pose index of each hit, non-decreasing.
+        ids : (K,) int64 — lattice point id of each hit.
+        """
+        apexes = np.atleast_2d(np.asarray(apexes_mm, dtype=np.float64))
+        axes = np.atleast_2d(np.asarray(axes, dtype=np.float64))
+        c, radius = cone.enclosing_ball()
+        offsets = self._ball_offsets(radius)
+        shape = np.array(self.ids.shape)
+        flat = self.ids.ravel()
+        strides = np.array([shape[1] * shape[2], shape[2], 1])
+        tan2 = cone.tan_half_angle**2
+        poses: list[NDArray[np.int64]] = []
+        hits: list[NDArray[np.int64]] = []
+        for s in range(0, len(apexes), batch):
+            a = apexes[s : s + batch]
+            x = axes[s : s + batch]
+            centre = np.rint((a + c * x - self.origin_mm) / self.spacing_mm).astype(np.int64)
+            cells = centre[:, None, :] + offsets[None, :, :]  # (b, S, 3)
+            valid = np.all((cells >= 0) & (cells < shape), axis=2)
+            v = self.origin_mm + cells * self.spacing_mm - a[:, None, :]
+            t = np.einsum("bsi,bi->bs", v, x)
+            r2 = np.einsum("bsi,bsi->bs", v, v) - t * t
+            inside = valid & (t >= 0.0) & (t <= cone.depth_mm) & (r2 <= t * t * tan2 + 1e-9)
+            b_idx, s_idx = np.nonzero(inside)
+            ids = flat[cells[b_idx, s_idx] @ strides]
+            ok = ids >= 0
+            poses.append(b_idx[ok] + s)
+            hits.append(ids[ok])
+        if not poses:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate(poses), np.concatenate(hits)
+
+    def incidence(
+        self, cone: Cone, apexes_mm: NDArray[np.floating], axes: NDArray[np.floating], n_points: int
+    ) -> sparse.csr_matrix:
+        """(poses × points) bool incidence of lattice points in each pose's cone."""
+        pose, ids = self.cone_points(cone, apexes_mm, axes)
+        m = sparse.csr_matrix(
+            (np.ones(len(ids), dtype=bool), (pose, ids)), shape=(len(apexes_mm), n_points)
+        )
+        m.sort_indices()
+        return m

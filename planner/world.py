@@ -32,7 +32,7 @@ from planner.geometry import lattice_points
 from planner.hilbert_map import HilbertMap
 from planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Scenario
 from planner.search import Graph
-from planner.sensor import Cone
+from planner.sensor import Cone, LatticeIndex
 
 __all__ = ["SensingResult", "World", "build_world"]
 
@@ -61,22 +61,30 @@ class World:
         self.vertex_tree = cKDTree(ws.positions_mm)
 
         # Query lattice: inside the organ and inside at least one vertex cone.
-        lat = lattice_points(
-            scenario.anatomy.box_min_mm, scenario.anatomy.box_max_mm, config.map.lattice_mm
-        )
-        labels = scenario.truth.lookup(lat)
-        lat = lat[labels >= LABEL_ORGAN]
-        inc = self.cone.incidence(ws.positions_mm, ws.normals, lat)
+        sp = config.map.lattice_mm
+        box_min, box_max = scenario.anatomy.box_min_mm, scenario.anatomy.box_max_mm
+        axes_1d = [np.arange(lo + sp / 2, hi, sp) for lo, hi in zip(box_min, box_max, strict=True)]
+        shape = tuple(len(a) for a in axes_1d)
+        origin = np.array([a[0] for a in axes_1d])
+        lat = lattice_points(box_min, box_max, sp)
+        organ = scenario.truth.lookup(lat) >= LABEL_ORGAN
+        ids = np.full(len(lat), -1, dtype=np.int64)
+        ids[organ] = np.arange(int(organ.sum()))
+        index = LatticeIndex(origin, sp, ids.reshape(shape))
+        inc = index.incidence(self.cone, ws.positions_mm, ws.normals, int(organ.sum()))
         reach = np.asarray(inc.sum(axis=0)).ravel() > 0
         keep = np.flatnonzero(reach)
-        remap = np.full(len(lat), -1, dtype=np.int64)
+        remap = np.full(int(organ.sum()), -1, dtype=np.int64)
         remap[keep] = np.arange(len(keep))
         inc = inc[:, keep].tocsr()
         inc.sort_indices()
-        self.query_points_mm: NDArray[np.float64] = lat[keep]
-        self.query_labels: NDArray[np.bool_] = scenario.truth.lookup(self.query_points_mm) == LABEL_TUMOR
+        ids[organ] = remap
+        self.lattice = LatticeIndex(origin, sp, ids.reshape(shape))
+        self.query_points_mm: NDArray[np.float64] = lat[organ][keep]
+        self.query_labels: NDArray[np.bool_] = (
+            scenario.truth.lookup(self.query_points_mm) == LABEL_TUMOR
+        )
         self.incidence: sparse.csr_matrix = inc
-        self.query_tree = cKDTree(self.query_points_mm)
 
         # Tumor points; reachable = inside some vertex cone.
         tp = scenario.tumor_points_mm
@@ -116,21 +124,17 @@ class World:
         point ids each pose's cone contains."""
         apexes = np.atleast_2d(np.asarray(apexes_mm, dtype=np.float64))
         axes = np.atleast_2d(np.asarray(axes, dtype=np.float64))
-        c, radius = self.cone.enclosing_ball()
-        cands = self.query_tree.query_ball_point(apexes + c * axes, r=radius + 1e-9)
-        observed: list[NDArray[np.int64]] = []
-        hits: list[NDArray[np.int64]] = []
+        _, ids = self.lattice.cone_points(self.cone, apexes, axes)
         tp = self.tumor_points_mm
-        for k, cand in enumerate(cands):
-            idx = np.fromiter(cand, dtype=np.int64, count=len(cand))
-            if len(idx):
-                observed.append(idx[self.cone.contains(apexes[k], axes[k], self.query_points_mm[idx])])
+        hits: list[NDArray[np.int64]] = []
+        for k in range(len(apexes)):
             if len(undetected):
-                hits.append(undetected[self.cone.contains(apexes[k], axes[k], tp[undetected])])
+                inside = self.cone.contains(apexes[k], axes[k], tp[undetected])
+                hits.append(undetected[inside])
+                undetected = undetected[~inside]
             else:
                 hits.append(np.zeros(0, np.int64))
-        obs = np.unique(np.concatenate(observed)) if observed else np.zeros(0, np.int64)
-        return SensingResult(observed=obs, tumor_hits=hits)
+        return SensingResult(observed=np.unique(ids), tumor_hits=hits)
 
 
 _CACHE: OrderedDict[tuple[str, str], World] = OrderedDict()
