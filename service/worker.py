@@ -193,6 +193,7 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
         "auprc",
         "positive_rate",
         "stop_reason",
+        "timings",
     )
     out = {k: result.get(k) for k in keys}
     iterations = result.get("iterations")

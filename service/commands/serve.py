@@ -48,7 +48,14 @@ def run(args: argparse.Namespace) -> int:
         )
         raise ConfigError(f"invalid settings: {problems}") from exc
     app = create_app(settings)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    uvicorn.run(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        access_log=False,
+        timeout_graceful_shutdown=5,  # open SSE streams must not hold up a restart
+    )
     return 0
 
 

@@ -85,11 +85,13 @@ def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None
     server: Server = make_server("graceful", ANATOMAP_WORKERS="1")
     with server.client() as c:
         job_id = submit(c, "tiny-0-0", seed=8, **LONG).json()["id"]
-        for _ in follow_until_iteration(c, job_id):
-            break
-    t0 = time.monotonic()
-    server.stop()  # SIGTERM: must not wait for the job to finish
-    assert time.monotonic() - t0 < 10
+        with c.stream("GET", f"/jobs/{job_id}/events") as stream:  # held open across the stop
+            for line in stream.iter_lines():
+                if line.startswith("event: iteration"):
+                    break
+            t0 = time.monotonic()
+            server.stop()  # SIGTERM: must not wait for the job or the open stream
+            assert time.monotonic() - t0 < 10
     server.start()
     with server.client() as c:
         final = wait_state(c, job_id, {"succeeded", "failed"}, timeout_s=90)
