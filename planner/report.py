@@ -167,7 +167,7 @@ def _planning_iteration(
     sc = ax.scatter(ij[:, 1], ij[:, 0], c=snap["g"], s=9, marker="s", cmap="magma")
     fig.colorbar(sc, ax=ax, label="vertex value g(V) = max EI in cone")
     trav = ij[snap["travelled"]]
-    ax.plot(trav[:, 1], trav[:, 0], color="white", lw=1, ls=":", label="travelled")
+    ax.plot(trav[:, 1], trav[:, 0], color="dimgray", lw=1.5, ls=":", label="travelled")
     for m, path in snap["paths"].items():
         p = ij[path]
         ax.plot(p[:, 1], p[:, 0], lw=2, color=COLORS.get(m, "gray"), label=m)
