@@ -103,6 +103,7 @@ class Dispatcher:
         self._executor: Executor | None = None
         self._client: Any = None
         self._running: dict[str, asyncio.Future[Any]] = {}
+        self._completions: set[asyncio.Task[None]] = set()  # strong refs until done
         self._wakeup = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._loop_ref: asyncio.AbstractEventLoop | None = None
@@ -188,7 +189,13 @@ class Dispatcher:
                 files.events, {"type": "state", "state": "running", "attempt": job.attempts}
             )
 
-        await asyncio.to_thread(prepare)
+        try:
+            await asyncio.to_thread(prepare)
+        except OSError as exc:
+            await asyncio.to_thread(
+                _record, self.settings, self.store, job, "failed", f"could not start: {exc}"
+            )
+            return
         spec = {
             "id": job.id,
             "kind": job.kind,
@@ -206,7 +213,12 @@ class Dispatcher:
             return
         wrapped = asyncio.wrap_future(future)
         self._running[job.id] = wrapped
-        wrapped.add_done_callback(lambda f: asyncio.ensure_future(self._complete(job, f)))
+        wrapped.add_done_callback(lambda f: self._on_done(job, f))
+
+    def _on_done(self, job: Job, future: asyncio.Future[Any]) -> None:
+        task = asyncio.ensure_future(self._complete(job, future))
+        self._completions.add(task)
+        task.add_done_callback(self._completions.discard)
 
     async def _complete(self, job: Job, future: asyncio.Future[Any]) -> None:
         try:

@@ -29,8 +29,9 @@ Outcome = dict[str, Any]
 
 
 def init_worker() -> None:
-    """Pool initializer: on Linux, die with the server (``PR_SET_PDEATHSIG``), so a
-    ``kill -9`` of the server leaves no orphan writing to a job it no longer owns."""
+    """Pool initializer (runs before numpy is imported): on Linux, die with the server
+    (``PR_SET_PDEATHSIG``), so a ``kill -9`` of the server leaves no orphan writing to a
+    job it no longer owns; limit math-library threads."""
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL("libc.so.6", use_errno=True)
@@ -38,6 +39,10 @@ def init_worker() -> None:
         except OSError:
             pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # One BLAS/OpenMP thread per worker unless told otherwise: the pool already runs one
+    # job per core, and oversubscribed math libraries slow every job down.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
 
 
 def warm() -> int:

@@ -157,16 +157,20 @@ async def job_log(
     reader), and with ``follow=true`` the rest as it is written."""
     files = JobFiles.of(settings.jobs_dir, job.id)
     headers = {"Content-Disposition": f'attachment; filename="{job.id}.mcap"'}
+    path = files.mcap_attempt(job.attempts)
     if job.state not in ("queued", "running"):
         if files.mcap.is_file():
             return FileResponse(files.mcap, media_type="application/octet-stream", headers=headers)
-        raise JobNotFound(f"job {job.id} ({job.state}) has no MCAP log")
-    path = files.mcap_attempt(job.attempts)
+        if not path.is_file():
+            raise JobNotFound(f"job {job.id} ({job.state}) has no MCAP log")
+        # A run cut short by a crash: what it wrote, without a summary section.
     try:
         stream = await asyncio.to_thread(open, path, "rb")
     except FileNotFoundError:
         if files.mcap.is_file():
             return FileResponse(files.mcap, media_type="application/octet-stream", headers=headers)
+        if job.state not in ("queued", "running"):
+            raise JobNotFound(f"job {job.id} ({job.state}) has no MCAP log") from None
         raise JobConflict(f"job {job.id} is {job.state} and has not written a log yet") from None
     body = mcap_tail(stream, path, store, job.id, follow=follow, poll_s=settings.poll_interval_s)
     return StreamingResponse(body, media_type="application/octet-stream", headers=headers)
