@@ -34,7 +34,7 @@ from planner.config import METHODS, EpisodeConfig
 from planner.episode import EpisodeResult, run_episode, start_vertex_for
 from planner.errors import ConfigError
 from planner.scenario import Scenario, load_scenario, read_manifest
-from planner.synthetic import make_synthetic
+from planner.synthetic import SyntheticSpec, make_synthetic
 from planner.world import build_world
 
 __all__ = [
@@ -57,13 +57,14 @@ class SyntheticSource:
 
     layout: int
     seed: int = 0
+    spec: SyntheticSpec | None = None
 
     @property
     def key(self) -> str:
         return f"synthetic-{self.seed}-{self.layout}"
 
     def load(self) -> Scenario:
-        return make_synthetic(self.layout, seed=self.seed)
+        return make_synthetic(self.layout, seed=self.seed, spec=self.spec)
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,9 @@ On disk a scenario is a directory ``<store>/<id>/`` holding
 - ``scenario.json`` — the manifest: id, format version, meta (provenance), counts, tumor
   volumes and the anatomy box;
 - ``arrays.npz`` — every array (uncompressed ``numpy.savez``, loadable without nibabel);
-- ``surface.ply`` — the organ surface mesh (binary little-endian PLY), when present.
+- ``surface.ply`` — the organ surface mesh (binary little-endian PLY, float32) for
+  viewers such as 3D Slicer and MeshLab, when present; the exact float64 mesh is also
+  in the npz.
 
 Directories are written atomically: into a hidden temporary sibling, then renamed.
 """
@@ -330,6 +332,9 @@ def _arrays(scn: Scenario) -> dict[str, np.ndarray]:
     }
     for k, t in enumerate(scn.tumors):
         arrays[f"tumor_{k}_points_mm"] = t.points_mm
+    if scn.surface is not None:
+        arrays["surface_vertices_mm"] = scn.surface.vertices_mm
+        arrays["surface_faces"] = scn.surface.faces
     return arrays
 
 
@@ -342,9 +347,6 @@ def content_hash(scn: Scenario) -> str:
         h.update(str(arr.shape).encode())
         h.update(np.ascontiguousarray(arr).tobytes())
     h.update(json.dumps(scn.meta, sort_keys=True, default=str).encode())
-    if scn.surface is not None:
-        h.update(np.ascontiguousarray(scn.surface.vertices_mm).tobytes())
-        h.update(np.ascontiguousarray(scn.surface.faces).tobytes())
     return h.hexdigest()
 
 
@@ -463,7 +465,9 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
     except KeyError as exc:
         raise ScenarioError(f"{path / ARRAYS}: missing array {exc}") from exc
     surface = None
-    if manifest.get("has_surface"):
+    if "surface_vertices_mm" in a:
+        surface = SurfaceMesh(vertices_mm=a["surface_vertices_mm"], faces=a["surface_faces"])
+    elif manifest.get("has_surface"):
         v, f = plyio.read_ply(path / SURFACE)
         surface = SurfaceMesh(vertices_mm=v, faces=f)
     return Scenario(
