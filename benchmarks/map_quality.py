@@ -24,7 +24,9 @@ from planner.world import World
 def full_scan_auprc(world: World, chunk_vertices: int = 24) -> tuple[float, float, int]:
     m = world.new_map()
     observed = np.zeros(len(world.query_points_mm), dtype=bool)
-    order = np.lexsort((world.scenario.workspace.grid_ij[:, 1], world.scenario.workspace.grid_ij[:, 0]))
+    order = np.lexsort(
+        (world.scenario.workspace.grid_ij[:, 1], world.scenario.workspace.grid_ij[:, 0])
+    )
     t_update = 0.0
     updates = 0
     for s in range(0, len(order), chunk_vertices):
@@ -57,9 +59,14 @@ def main() -> None:
     for update in args.updates:
         for f in args.factors:
             cfg = EpisodeConfig(
-                map=MapConfig(length_scale_factor=f, update=update, truncate=args.truncate,
-                              lattice_mm=args.lattice, prior_variance=args.prior,
-                              em_iterations=args.em)
+                map=MapConfig(
+                    length_scale_factor=f,
+                    update=update,
+                    truncate=args.truncate,
+                    lattice_mm=args.lattice,
+                    prior_variance=args.prior,
+                    em_iterations=args.em,
+                )
             )
             scores, times = [], []
             for scn in scenarios:
@@ -68,12 +75,20 @@ def main() -> None:
                 scores.append(a)
                 times.append(t)
             ell = World(scenarios[0], cfg).new_map().length_scale_mm
-            row = {"update": update, "length_scale_factor": f, "length_scale_mm": round(ell, 2),
-                   "auprc_mean": float(np.mean(scores)), "auprc": [round(s, 3) for s in scores],
-                   "update_ms": float(np.mean(times))}
+            row = {
+                "update": update,
+                "length_scale_factor": f,
+                "length_scale_mm": round(ell, 2),
+                "auprc_mean": float(np.mean(scores)),
+                "auprc": [round(s, 3) for s in scores],
+                "update_ms": float(np.mean(times)),
+            }
             rows.append(row)
-            print(f"{update:9s} f={f:4.2f} ell={ell:5.2f} mm  AUPRC {np.mean(scores):.3f} "
-                  f"{row['auprc']}  update {np.mean(times):6.1f} ms", flush=True)
+            print(
+                f"{update:9s} f={f:4.2f} ell={ell:5.2f} mm  AUPRC {np.mean(scores):.3f} "
+                f"{row['auprc']}  update {np.mean(times):6.1f} ms",
+                flush=True,
+            )
     print(json.dumps({"rows": rows}))
 
 

@@ -45,7 +45,9 @@ def main() -> None:
             for r in res.records:
                 for k in parts:
                     rows[k].append(getattr(r, k))
-                rows["iteration_ms"].append(r.map_update_ms + r.ei_ms + r.vertex_values_ms + r.search_ms)
+                rows["iteration_ms"].append(
+                    r.map_update_ms + r.ei_ms + r.vertex_values_ms + r.search_ms
+                )
     hinges = int(np.prod(cfg.map.hinges))
     out = {
         "method": args.method,
@@ -60,8 +62,10 @@ def main() -> None:
         "median_episode_ms": float(np.median(episodes)),
     }
     print(f"{out['iterations']} iterations at {hinges} hinges / {out['vertices']} vertices:")
-    print(f"  median iteration {out['median_iteration_ms']:.1f} ms (map+EI+g+search), "
-          f"p90 {out['p90_iteration_ms']:.1f} ms")
+    print(
+        f"  median iteration {out['median_iteration_ms']:.1f} ms (map+EI+g+search), "
+        f"p90 {out['p90_iteration_ms']:.1f} ms"
+    )
     for k, v in out["breakdown_median_ms"].items():
         print(f"  {k:18s} {v:7.1f}")
     print(json.dumps(out))

@@ -28,6 +28,9 @@ METHODS = (
     "astar-distance",
     "dijkstra-ei",
     "oracle",
+    # Beyond the paper (issue 5): a raster baseline and an information-rate planner.
+    "boustrophedon",
+    "gain-rate",
 )
 
 
@@ -86,7 +89,9 @@ class MapConfig:
         if self.update not in ("coupled", "diagonal"):
             raise ConfigError(f"map.update must be 'coupled' or 'diagonal', got {self.update!r}")
         if not isinstance(self.em_iterations, int) or self.em_iterations < 1:
-            raise ConfigError(f"map.em_iterations must be an integer >= 1, got {self.em_iterations!r}")
+            raise ConfigError(
+                f"map.em_iterations must be an integer >= 1, got {self.em_iterations!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -138,12 +143,21 @@ class StopConfig:
         Length budget; an episode that exhausts it ends with ``reached = False``.
     max_iterations : int
         Planning-iteration budget.
+    map_residual_mm3 : float
+        Rule ``map``: stop once the expected tumor volume still unobserved on the query
+        lattice, ``Σ_{q unobserved} μ(q) · lattice_mm³``, is below this (mm³) ...
+    map_cone_mm3 : float
+        ... or once no single cone would newly observe more than this expected tumor
+        volume, ``max_V Σ_{q ∈ cone(V), unobserved} μ(q) · lattice_mm³`` (mm³).
+        Either condition stops; set one to 0 to use only the other.
     """
 
     rule: Literal["oracle", "map"] = "oracle"
     detection_target: float = 0.95
     max_length_mm: float = 6000.0
     max_iterations: int = 400
+    map_residual_mm3: float = 1000.0
+    map_cone_mm3: float = 100.0
 
     def __post_init__(self) -> None:
         if self.rule not in ("oracle", "map"):
@@ -157,6 +171,12 @@ class StopConfig:
             raise ConfigError(
                 f"stop.max_iterations must be an integer >= 1, got {self.max_iterations!r}"
             )
+        _positive("stop.map_residual_mm3", self.map_residual_mm3, allow_zero=True)
+        _positive("stop.map_cone_mm3", self.map_cone_mm3, allow_zero=True)
+
+    def map_says_done(self, residual_mm3: float, best_cone_mm3: float) -> bool:
+        """The ``map`` rule: little expected tumor volume is left to observe (mm³)."""
+        return residual_mm3 < self.map_residual_mm3 or best_cone_mm3 < self.map_cone_mm3
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ Everything is deterministic given the scenario, method, config, start vertex and
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -26,6 +27,7 @@ from numpy.typing import NDArray
 from planner.acquisition import expected_improvement, vertex_values
 from planner.config import EpisodeConfig
 from planner.errors import ConfigError
+from planner.informed import map_stop_measures
 from planner.methods import PlanContext, make_planner
 from planner.metrics import auprc
 from planner.scenario import Scenario
@@ -62,6 +64,10 @@ class IterationRecord:
     search_ms: float
     sensing_ms: float
     new_points: int
+    #: Expected tumor volume still unobserved on the lattice, Σ μ v_q (mm³; map stop rule).
+    residual_mm3: float = float("nan")
+    #: Largest expected newly observed tumor volume of one cone (mm³; map stop rule).
+    best_cone_mm3: float = float("nan")
 
 
 @dataclass
@@ -102,6 +108,10 @@ class EpisodeResult:
     config: dict[str, Any] = field(default_factory=dict)
     #: Final occupancy mean at the scenario's evaluation points (not serialised).
     eval_occupancy: NDArray[np.float64] | None = field(default=None, repr=False)
+    #: Stop rule in force; under ``map`` the episode runs past the detection target.
+    stop_rule: str = "oracle"
+    #: Whether the detection target was crossed (``arc_length_mm`` is then its length).
+    crossed_target: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -156,7 +166,8 @@ class _Episode:
                 self.curve.append([float(arc), self.detection])
             if self.crossed_at is None and self.target_met():
                 self.crossed_at = float(arc)
-                return True
+                if self.config.stop.rule == "oracle":
+                    return True
         return False
 
     def update_map(self) -> int:
@@ -183,7 +194,7 @@ class _Episode:
         step = self.config.planner.step_mm
         travelled = 0.0
         reached = [path[0]]
-        for u, v in zip(path[:-1], path[1:], strict=True):
+        for u, v in itertools.pairwise(path):
             a, b = w.positions_mm[u], w.positions_mm[v]
             seg = float(np.linalg.norm(b - a))
             n = max(1, int(np.ceil(seg / step - 1e-9)))
@@ -251,7 +262,9 @@ def run_episode(
     t_start = time.perf_counter()
     ep = _Episode(world, config, start)
     stop = config.stop
-    timings = {k: 0.0 for k in ("map_update_ms", "ei_ms", "vertex_values_ms", "search_ms", "sensing_ms")}
+    timings = {
+        k: 0.0 for k in ("map_update_ms", "ei_ms", "vertex_values_ms", "search_ms", "sensing_ms")
+    }
 
     # First observation at the start pose (Algorithm 1, line 7).
     t0 = time.perf_counter()
@@ -268,12 +281,26 @@ def run_episode(
         n_new = ep.update_map()
         t_map = (time.perf_counter() - t0) * 1e3
         t_ei, t_vv = ep.evaluate_ei()
+        residual, best_cone = map_stop_measures(
+            world.incidence, ep.occ, ep.observed, config.map.lattice_mm**3
+        )
+        if stop.rule == "map" and stop.map_says_done(residual, best_cone):
+            reason = "map"
+            break
         t0 = time.perf_counter()
-        ctx = PlanContext(world=world, config=config, g=ep.g, detected=ep.detected)
+        ctx = PlanContext(
+            world=world,
+            config=config,
+            g=ep.g,
+            detected=ep.detected,
+            occupancy=ep.occ,
+            observed=ep.observed,
+        )
         path, goal = planner.next_path(ctx, ep.current)
         t_search = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
-        budget = config.planner.replan_mm if planner.replan else float("inf")
+        replan_mm = planner.replan_mm or config.planner.replan_mm
+        budget = replan_mm if planner.replan else float("inf")
         if len(path) < 2:
             segment, met = [ep.current], False
             reason = "stuck"
@@ -293,6 +320,8 @@ def run_episode(
             search_ms=t_search,
             sensing_ms=t_sense,
             new_points=n_new,
+            residual_mm3=residual,
+            best_cone_mm3=best_cone,
         )
         records.append(rec)
         for key in timings:
@@ -324,7 +353,8 @@ def run_episode(
     labels = scenario.anatomy.eval_labels
     score = auprc(labels, occ_eval)
     timings["total_ms"] = (time.perf_counter() - t_start) * 1e3
-    reached = reason == "target"
+    # Under the map rule "reached" means the target was crossed before the map stopped.
+    reached = reason == "target" or (stop.rule == "map" and ep.crossed_at is not None)
     n_tumor = len(world.tumor_points_mm)
     return EpisodeResult(
         scenario_id=scenario.id,
@@ -347,6 +377,8 @@ def run_episode(
         records=records,
         config=config.to_dict(),
         eval_occupancy=occ_eval,
+        stop_rule=stop.rule,
+        crossed_target=ep.crossed_at is not None,
     )
 
 
@@ -381,10 +413,22 @@ def planning_snapshot(
             break
     ep.update_map()
     ep.evaluate_ei()
-    ctx = PlanContext(world=world, config=config, g=ep.g, detected=ep.detected)
+    ctx = PlanContext(
+        world=world,
+        config=config,
+        g=ep.g,
+        detected=ep.detected,
+        occupancy=ep.occ,
+        observed=ep.observed,
+    )
     paths: dict[str, list[int]] = {}
     goals: dict[str, int] = {}
     for m in methods:
         paths[m], goals[m] = make_planner(m).next_path(ctx, ep.current)
-    return {"g": ep.g.copy(), "current": ep.current, "goals": goals, "paths": paths,
-            "travelled": list(ep.path)}
+    return {
+        "g": ep.g.copy(),
+        "current": ep.current,
+        "goals": goals,
+        "paths": paths,
+        "travelled": list(ep.path),
+    }

@@ -39,9 +39,9 @@ from planner.world import build_world
 
 __all__ = [
     "ScenarioSource",
-    "compare_to_baseline",
     "StoredSource",
     "SyntheticSource",
+    "compare_to_baseline",
     "make_executor",
     "parse_methods",
     "run_evaluation",
@@ -98,7 +98,9 @@ def parse_methods(spec: str | Sequence[str]) -> list[str]:
         return list(METHODS)
     bad = [n for n in names if n not in METHODS]
     if bad or not names:
-        raise ConfigError(f"unknown method(s) {bad or names}; choose from all, {', '.join(METHODS)}")
+        raise ConfigError(
+            f"unknown method(s) {bad or names}; choose from all, {', '.join(METHODS)}"
+        )
     return names
 
 
@@ -214,7 +216,9 @@ def run_evaluation(
     n_workers = getattr(executor, "_max_workers", None) or 2
     chunk = max(1, math.ceil(starts / max(1, n_workers)))
     chunks = [
-        (src, list(range(s, min(starts, s + chunk)))) for src in sources for s in range(0, starts, chunk)
+        (src, list(range(s, min(starts, s + chunk))))
+        for src in sources
+        for s in range(0, starts, chunk)
     ]
     total = len(sources) * starts * len(methods)
     t0 = time.perf_counter()
@@ -360,7 +364,9 @@ def compare_to_baseline(
             continue
         arc, barc = now[m]["arc_length_mm_mean"], b["arc_length_mm_mean"]
         if math.isfinite(barc) and (not math.isfinite(arc) or arc > barc * (1 + tolerance)):
-            problems.append(f"{m}: mean arc length {arc:.1f} mm > baseline {barc:.1f} mm × {1 + tolerance:g}")
+            problems.append(
+                f"{m}: mean arc length {arc:.1f} mm > baseline {barc:.1f} mm × {1 + tolerance:g}"
+            )
         au, bau = now[m]["auprc_mean"], b["auprc_mean"]
         if math.isfinite(bau) and (not math.isfinite(au) or au < bau * (1 - tolerance)):
             problems.append(f"{m}: mean AUPRC {au:.3f} < baseline {bau:.3f} × {1 - tolerance:g}")

@@ -43,7 +43,9 @@ def hinge_lattice(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Hinge points filling the box corner to corner: ((M, 3) points, (3,) spacing mm)."""
     axes = [np.linspace(lo, hi, n) for lo, hi, n in zip(box_min_mm, box_max_mm, shape, strict=True)]
-    spacing = np.array([(hi - lo) / (n - 1) for lo, hi, n in zip(box_min_mm, box_max_mm, shape, strict=True)])
+    spacing = np.array(
+        [(hi - lo) / (n - 1) for lo, hi, n in zip(box_min_mm, box_max_mm, shape, strict=True)]
+    )
     g = np.meshgrid(*axes, indexing="ij")
     return np.stack([a.ravel() for a in g], axis=1), spacing
 
@@ -149,7 +151,9 @@ class HilbertMap:
                 prec = (p0 + 2.0 * (phi.T @ sparse.diags(lam) @ phi)).tocsr()
                 diag = prec.diagonal()
                 m_inv = sparse.diags(1.0 / diag)
-                mean, _ = cg(prec, b0 + rhs_data, x0=mean, rtol=self.config.cg_rtol, maxiter=500, M=m_inv)
+                mean, _ = cg(
+                    prec, b0 + rhs_data, x0=mean, rtol=self.config.cg_rtol, maxiter=500, M=m_inv
+                )
                 self._diag = diag
                 self.precision = prec
         self.mean = np.asarray(mean, dtype=np.float64)

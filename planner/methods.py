@@ -40,6 +40,10 @@ class PlanContext:
     g: NDArray[np.float64]
     detected: NDArray[np.bool_]
     visited: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    #: (Q,) map occupancy mean at the query lattice (None when the caller has no map).
+    occupancy: NDArray[np.float64] | None = None
+    #: (Q,) bool: lattice points already inside a sensed cone.
+    observed: NDArray[np.bool_] | None = None
 
 
 def choose_goal(world: World, g: NDArray[np.float64], current: int) -> int:
@@ -69,6 +73,8 @@ class Planner:
 
     name = "base"
     replan = True
+    #: Replanning threshold (mm) of this planner; None = ``config.planner.replan_mm``.
+    replan_mm: float | None = None
 
     def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
         goal = choose_goal(ctx.world, ctx.g, current)
@@ -175,12 +181,24 @@ class Oracle(Planner):
 _PLANNERS: dict[str, type[Planner]] = {
     p.name: p for p in (Ours, OursNoReplan, StraightLine, AStarDistance, DijkstraEI, Oracle)
 }
-assert tuple(_PLANNERS) == METHODS
+
+
+def _planners() -> dict[str, type[Planner]]:
+    """The registry, with the planners beyond the paper (imported late: they import
+    this module) after the paper's methods."""
+    if len(_PLANNERS) < len(METHODS):
+        from planner.coverage import Boustrophedon
+        from planner.informed import GainRate
+
+        for p in (Boustrophedon, GainRate):
+            _PLANNERS.setdefault(p.name, p)
+        assert tuple(_PLANNERS) == METHODS
+    return _PLANNERS
 
 
 def make_planner(name: str) -> Planner:
     """Planner by name (see :data:`planner.config.METHODS`)."""
     try:
-        return _PLANNERS[name]()
+        return _planners()[name]()
     except KeyError:
-        raise ConfigError(f"unknown method {name!r}; choose from {', '.join(_PLANNERS)}") from None
+        raise ConfigError(f"unknown method {name!r}; choose from {', '.join(METHODS)}") from None

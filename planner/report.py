@@ -50,7 +50,8 @@ def format_summary(doc: dict[str, Any]) -> str:
         f"stop rule `{cfg['episode']['stop']['rule']}` at "
         f"{cfg['episode']['stop']['detection_target']:.0%} detection; "
         f"λ = {cfg['episode']['planner']['lam']:g}, replan every "
-        f"{cfg['episode']['planner']['replan_mm']:g} mm. Wall time {doc.get('wall_seconds', 0):.0f} s.",
+        f"{cfg['episode']['planner']['replan_mm']:g} mm. "
+        f"Wall time {doc.get('wall_seconds', 0):.0f} s.",
         "",
         "| method | reached | arc length (cm) | ratio to ours | ratio to oracle | AUPRC | "
         "positive rate | median iteration (ms) |",
@@ -216,11 +217,13 @@ def _occupancy(out: Path, scenario: Any, config: EpisodeConfig, start: int, seed
     labels = scenario.anatomy.eval_labels
     tumor = scenario.tumor_points_mm
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.5))
-    for ax, (a, b, name) in zip(axes[:2], [(0, 2, "top view (x–z)"), (0, 1, "side view (x–y)")],
-                                strict=True):
+    for ax, (a, b, name) in zip(
+        axes[:2], [(0, 2, "top view (x–z)"), (0, 1, "side view (x–y)")], strict=True
+    ):
         img, ext = _max_projection(pts, occ, a, b)
-        im = ax.imshow(img, origin="lower", extent=ext, cmap="viridis", vmin=0, vmax=1,
-                       aspect="auto")
+        im = ax.imshow(
+            img, origin="lower", extent=ext, cmap="viridis", vmin=0, vmax=1, aspect="auto"
+        )
         if len(tumor):
             ax.scatter(tumor[:, a], tumor[:, b], s=1, color="lime", alpha=0.3, label="true tumors")
         ax.set_title(f"occupancy, {name}")
@@ -230,8 +233,9 @@ def _occupancy(out: Path, scenario: Any, config: EpisodeConfig, start: int, seed
     if labels.any():
         rec, prec = pr_curve(labels, occ)
         axes[2].plot(rec, prec, color="tab:blue")
-    axes[2].axhline(float(labels.mean()) if len(labels) else 0, color="gray", ls="--",
-                    label="random classifier")
+    axes[2].axhline(
+        float(labels.mean()) if len(labels) else 0, color="gray", ls="--", label="random classifier"
+    )
     axes[2].set_xlabel("recall")
     axes[2].set_ylabel("precision")
     axes[2].set_title(f"PR curve, AUPRC {res.auprc:.3f}")

@@ -451,8 +451,11 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
             grid_ij=a["workspace_grid_ij"],
         )
         tumors = tuple(
-            Tumor(points_mm=a[f"tumor_{k}_points_mm"], volume_mm3=float(t["volume_mm3"]),
-                  label=int(t.get("label", k + 1)))
+            Tumor(
+                points_mm=a[f"tumor_{k}_points_mm"],
+                volume_mm3=float(t["volume_mm3"]),
+                label=int(t.get("label", k + 1)),
+            )
             for k, t in enumerate(manifest["tumors"])
         )
         truth = LabelVolume(labels=a["truth_labels"], affine=a["truth_affine"])

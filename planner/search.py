@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import heapq
 from collections.abc import Callable
-from itertools import count
+from itertools import count, pairwise
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,7 +51,9 @@ class Graph:
             list(zip(self.indices[a:b].tolist(), self.edge_of[a:b].tolist(), strict=True))
             for a, b in zip(self.indptr[:-1], self.indptr[1:], strict=True)
         ]
-        self.component = csgraph.connected_components(self.matrix(np.ones(len(e))), directed=False)[1]
+        self.component = csgraph.connected_components(self.matrix(np.ones(len(e))), directed=False)[
+            1
+        ]
 
     def neighbors(self, v: int) -> list[tuple[int, int]]:
         """(neighbour, edge id) pairs of vertex ``v``."""
@@ -146,7 +148,7 @@ def dijkstra(graph: Graph, source: int, target: int, weights: NDArray[np.floatin
 def path_cost(graph: Graph, path: list[int], weights: NDArray[np.floating]) -> float:
     """Sum of edge weights along ``path`` (consecutive vertices must be adjacent)."""
     total = 0.0
-    for u, v in zip(path[:-1], path[1:], strict=True):
+    for u, v in pairwise(path):
         for nb, e in graph.neighbors(u):
             if nb == v:
                 total += float(weights[e])

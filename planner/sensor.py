@@ -119,9 +119,9 @@ class Cone:
             rows.append(np.full(len(inside), k, dtype=np.int64))
             cols.append(inside)
         r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
-        c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+        cc = np.concatenate(cols) if cols else np.zeros(0, np.int64)
         data = np.ones(len(r), dtype=bool)
-        return sparse.csr_matrix((data, (r, c)), shape=(len(apexes_mm), len(points_mm)))
+        return sparse.csr_matrix((data, (r, cc)), shape=(len(apexes_mm), len(points_mm)))
 
 
 _OFFSETS: dict[tuple[float, float], NDArray[np.int64]] = {}

@@ -103,9 +103,7 @@ def make_synthetic(
         cx, cz = rng.uniform(0.15 * size, 0.85 * size, size=2)
         cy = float(surface_height_mm(np.array([cx]), np.array([cz]), size)[0]) - depth
         centre = np.array([cx, cy, cz])
-        if any(
-            np.linalg.norm(centre - c) < rmax + float(a.max()) + 4.0 for c, a, _ in tumors_geo
-        ):
+        if any(np.linalg.norm(centre - c) < rmax + float(a.max()) + 4.0 for c, a, _ in tumors_geo):
             continue
         tumors_geo.append((centre, semi, _random_rotation(rng)))
 
@@ -114,13 +112,18 @@ def make_synthetic(
     box_min = np.array([0.0, float(h.min()) - sensor.depth_mm - 2.0, 0.0])
     box_max = np.array([size, float(h.max()) + 1.0, size])
     vox = spec.voxel_mm
-    shape = tuple(int(np.ceil((hi - lo) / vox)) + 1 for lo, hi in zip(box_min, box_max, strict=True))
+    shape = tuple(
+        int(np.ceil((hi - lo) / vox)) + 1 for lo, hi in zip(box_min, box_max, strict=True)
+    )
     affine = np.diag([vox, vox, vox, 1.0])
     affine[:3, 3] = box_min
     gi, gj, gk = np.meshgrid(*[np.arange(n) for n in shape], indexing="ij", sparse=True)
     wx, wy, wz = box_min[0] + gi * vox, box_min[1] + gj * vox, box_min[2] + gk * vox
-    top = surface_height_mm(np.broadcast_to(wx, (shape[0], 1, shape[2])),
-                            np.broadcast_to(wz, (shape[0], 1, shape[2])), size)
+    top = surface_height_mm(
+        np.broadcast_to(wx, (shape[0], 1, shape[2])),
+        np.broadcast_to(wz, (shape[0], 1, shape[2])),
+        size,
+    )
     labels = np.zeros(shape, dtype=np.uint8)
     organ = (wy <= top) & (wy >= top - spec.thickness_mm)
     labels[organ] = LABEL_ORGAN

@@ -37,8 +37,10 @@ def grid_search(
 
     config = config or EpisodeConfig()
     combos = list(itertools.product(lambdas, thresholds_mm))
-    cfgs = [config.replace(planner={"lam": float(lam), "replan_mm": float(th)}).to_dict()
-            for lam, th in combos]
+    cfgs = [
+        config.replace(planner={"lam": float(lam), "replan_mm": float(th)}).to_dict()
+        for lam, th in combos
+    ]
     bar = tqdm(total=len(combos), desc="grid", unit="setting", disable=not progress)
     results: list[list[dict[str, Any]]] = []
     if executor is None:
@@ -46,7 +48,9 @@ def grid_search(
             results.append(run_chunk(source, range(starts), [method], cfg, seed))
             bar.update()
     else:
-        futures = [executor.submit(run_chunk, source, range(starts), [method], cfg, seed) for cfg in cfgs]
+        futures = [
+            executor.submit(run_chunk, source, range(starts), [method], cfg, seed) for cfg in cfgs
+        ]
         for fut in futures:
             results.append(fut.result())
             bar.update()
@@ -55,14 +59,16 @@ def grid_search(
     for (lam, th), trials in zip(combos, results, strict=True):
         arcs = np.array([t["arc_length_mm"] for t in trials])
         au = np.array([t["auprc"] for t in trials], dtype=float)
-        rows.append({
-            "lam": float(lam),
-            "replan_mm": float(th),
-            "arc_length_mm_mean": float(arcs.mean()),
-            "arc_length_mm_std": float(arcs.std(ddof=1)) if len(arcs) > 1 else 0.0,
-            "auprc_mean": float(np.nanmean(au)) if np.isfinite(au).any() else math.nan,
-            "unreached": int(sum(not t["reached"] for t in trials)),
-        })
+        rows.append(
+            {
+                "lam": float(lam),
+                "replan_mm": float(th),
+                "arc_length_mm_mean": float(arcs.mean()),
+                "arc_length_mm_std": float(arcs.std(ddof=1)) if len(arcs) > 1 else 0.0,
+                "auprc_mean": float(np.nanmean(au)) if np.isfinite(au).any() else math.nan,
+                "unreached": int(sum(not t["reached"] for t in trials)),
+            }
+        )
     rows.sort(key=lambda r: (r["unreached"], r["arc_length_mm_mean"]))
     return rows
 

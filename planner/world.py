@@ -118,7 +118,10 @@ class World:
             return self._eval_phi
 
     def sense(
-        self, apexes_mm: NDArray[np.floating], axes: NDArray[np.floating], undetected: NDArray[np.int64]
+        self,
+        apexes_mm: NDArray[np.floating],
+        axes: NDArray[np.floating],
+        undetected: NDArray[np.int64],
     ) -> SensingResult:
         """Sense at each pose: lattice points observed, and which ``undetected`` tumor
         point ids each pose's cone contains."""

@@ -25,8 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--starts", type=int, default=10, help="random starts per scenario (default 10)")
     p.add_argument("--methods", default="all", help="'all' or a comma-separated list")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: cores)")
-    p.add_argument("--scheduler", metavar="ADDR", help="Dask scheduler address (e.g. tcp://host:8786)")
+    p.add_argument(
+        "--workers", type=int, default=None, help="local worker processes (default: cores)"
+    )
+    p.add_argument(
+        "--scheduler", metavar="ADDR", help="Dask scheduler address (e.g. tcp://host:8786)"
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

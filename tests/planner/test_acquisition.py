@@ -31,8 +31,6 @@ def test_ei_nonnegative_and_monotone_in_std():
 
 
 def test_vertex_values_max_per_row_and_empty_rows():
-    inc = sparse.csr_matrix(
-        np.array([[1, 0, 1, 0], [0, 0, 0, 0], [0, 1, 1, 1]], dtype=bool)
-    )
+    inc = sparse.csr_matrix(np.array([[1, 0, 1, 0], [0, 0, 0, 0], [0, 1, 1, 1]], dtype=bool))
     ei = np.array([0.1, 0.7, 0.3, 0.2])
     assert vertex_values(inc, ei) == pytest.approx([0.3, 0.0, 0.7])

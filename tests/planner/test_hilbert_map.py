@@ -24,7 +24,7 @@ def _sphere_scan(update: str):
 
 
 def test_coupled_map_learns_a_sphere():
-    score, p, std, truth = _sphere_scan("coupled")
+    score, p, _std, truth = _sphere_scan("coupled")
     assert score >= 0.9
     assert p[truth].mean() > 0.5 > p[~truth].mean()
 

@@ -64,7 +64,7 @@ def test_invalid_ids_are_rejected(bad):
 def test_corrupt_manifest_names_the_file(scn, tmp_path):
     path = save_scenario(scn, tmp_path)
     (path / "scenario.json").write_text("{not json")
-    with pytest.raises(ScenarioError, match="scenario.json"):
+    with pytest.raises(ScenarioError, match=r"scenario\.json"):
         read_manifest(path)
     with pytest.raises(ScenarioNotFound):
         read_manifest(tmp_path / "nope")
@@ -73,7 +73,7 @@ def test_corrupt_manifest_names_the_file(scn, tmp_path):
 def test_missing_arrays_names_the_file(scn, tmp_path):
     path = save_scenario(scn, tmp_path)
     (path / "arrays.npz").unlink()
-    with pytest.raises(ScenarioError, match="arrays.npz"):
+    with pytest.raises(ScenarioError, match=r"arrays\.npz"):
         load_scenario(path)
 
 

@@ -18,7 +18,7 @@ def _grid(n=12, seed=0):
 
 @pytest.mark.parametrize("seed", range(5))
 def test_astar_cost_equals_dijkstra_cost(seed):
-    pos, edges, lengths, g = _grid(seed=seed)
+    pos, _edges, lengths, g = _grid(seed=seed)
     rng = np.random.default_rng(seed)
     w = lengths + rng.exponential(20.0, len(lengths))  # U = dist + λ U_EI >= dist
     src, dst = rng.choice(g.n, 2, replace=False)
@@ -30,7 +30,7 @@ def test_astar_cost_equals_dijkstra_cost(seed):
 
 
 def test_euclidean_heuristic_is_admissible():
-    pos, edges, lengths, g = _grid(seed=3)
+    pos, _edges, lengths, g = _grid(seed=3)
     w = lengths * 1.7 + 0.5
     goal = 17
     true_cost = csgraph.dijkstra(g.matrix(w), directed=False, indices=goal)
@@ -39,7 +39,7 @@ def test_euclidean_heuristic_is_admissible():
 
 
 def test_astar_without_heuristic_is_dijkstra():
-    pos, edges, lengths, g = _grid(seed=1)
+    _pos, _edges, lengths, g = _grid(seed=1)
     assert path_cost(g, astar(g, 0, 143, lengths), lengths) == pytest.approx(
         path_cost(g, dijkstra(g, 0, 143, lengths), lengths)
     )

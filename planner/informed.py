@@ -1,0 +1,170 @@
+"""Beyond the paper: planners that value *new* information per unit distance.
+
+Diagnosis behind them (issue 5): the paper's vertex value ``g(V) = max EI in V's cone``
+is nearly flat over all unsensed tissue, so its global argmax jumps across the surface
+(goal thrash), ignores how far the goal is (myopia about cost) and does not discount
+tissue the probe has already sensed (re-sensing). The measure and goal rule here fix
+the three, using only the map, the observed mask and the geometry (no ground truth):
+
+- **Information measure** — expected newly observed tumor volume of a cone,
+  ``G(V) = v_q · Σ_{q ∈ cone(V), q unobserved} μ(q)`` with ``μ`` the map's occupancy
+  mean and ``v_q = lattice_mm³`` the volume a lattice point stands for (mm³). Sensed
+  points contribute nothing (the sensor is noiseless); unsensed points count with the
+  map's belief, so tissue next to a found tumor (μ → 1) is worth more than unexplored
+  tissue (μ = ½ under the prior) and tissue next to sensed healthy tissue less.
+- **Goal by information per unit distance** over a short lookahead: the ``candidates``
+  vertices with the best ``G(V) / (d(V) + c)`` (``d`` = surface distance, ``c`` =
+  ``offset_mm``) are re-scored by the exact expected new volume of the *whole* shortest
+  path to them (the union of the cones along it, so gains on the way count and
+  overlaps count once), divided by its length plus ``c``; the best one is the goal.
+- **Path**: the shortest surface path (distance only: the EI term of the paper's cost
+  is what forces the detours the diagnosis measured).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from planner.methods import PlanContext, Planner
+
+__all__ = [
+    "GainRate",
+    "expected_new_volume",
+    "map_stop_measures",
+    "path_new_volume",
+    "unobserved_weights",
+]
+
+
+def unobserved_weights(
+    occupancy: NDArray[np.floating], observed: NDArray[np.bool_], point_volume_mm3: float
+) -> NDArray[np.float64]:
+    """Expected tumor volume each lattice point would add if sensed now (mm³).
+
+    Parameters
+    ----------
+    occupancy : (Q,) float — map occupancy mean μ at the query lattice, in [0, 1].
+    observed : (Q,) bool — lattice points already inside a sensed cone.
+    point_volume_mm3 : float — volume one lattice point stands for (``lattice_mm³``).
+
+    Returns
+    -------
+    (Q,) float64 — ``v_q μ(q)`` where unobserved, 0 where observed.
+    """
+    w = np.asarray(occupancy, dtype=np.float64) * float(point_volume_mm3)
+    return np.where(np.asarray(observed, dtype=bool), 0.0, w)
+
+
+def expected_new_volume(
+    incidence: sparse.csr_matrix,
+    occupancy: NDArray[np.floating],
+    observed: NDArray[np.bool_],
+    point_volume_mm3: float,
+) -> NDArray[np.float64]:
+    """``G(V)``: expected newly observed tumor volume of each vertex's cone (mm³).
+
+    Parameters
+    ----------
+    incidence : (N, Q) csr bool — lattice points inside each vertex's cone.
+    occupancy, observed, point_volume_mm3 : see :func:`unobserved_weights`.
+
+    Returns
+    -------
+    (N,) float64, ≥ 0.
+    """
+    w = unobserved_weights(occupancy, observed, point_volume_mm3)
+    return np.asarray(incidence @ w, dtype=np.float64).ravel()
+
+
+def path_new_volume(
+    incidence: sparse.csr_matrix, path: list[int] | NDArray[np.int64], weights: NDArray[np.float64]
+) -> float:
+    """Expected new tumor volume of the union of the cones at ``path``'s vertices (mm³).
+
+    ``weights`` are :func:`unobserved_weights`; a lattice point seen by several cones
+    of the path counts once.
+    """
+    rows = np.asarray(path, dtype=np.int64)
+    if len(rows) == 0:
+        return 0.0
+    ip = incidence.indptr
+    cols = np.concatenate([incidence.indices[ip[r] : ip[r + 1]] for r in rows])
+    return float(weights[np.unique(cols)].sum())
+
+
+def map_stop_measures(
+    incidence: sparse.csr_matrix,
+    occupancy: NDArray[np.floating],
+    observed: NDArray[np.bool_],
+    point_volume_mm3: float,
+) -> tuple[float, float]:
+    """What the map says is left to find (inputs as :func:`expected_new_volume`).
+
+    Returns
+    -------
+    residual_mm3 : float — expected tumor volume still unobserved on the whole lattice,
+        ``Σ_{q unobserved} v_q μ(q)``.
+    best_cone_mm3 : float — the largest expected newly observed volume of one cone,
+        ``max_V G(V)`` (0 for an empty workspace).
+    """
+    w = unobserved_weights(occupancy, observed, point_volume_mm3)
+    gain = np.asarray(incidence @ w).ravel()
+    return float(w.sum()), float(gain.max()) if len(gain) else 0.0
+
+
+class GainRate(Planner):
+    """Goal by expected new tumor volume per unit distance, one-step path lookahead.
+
+    See the module docstring. Parameters are class attributes (documented defaults):
+
+    - ``offset_mm`` = 10: ``c`` in ``gain / (distance + c)``, so a neighbouring vertex
+      with a little gain does not beat a rich one a few millimetres further;
+    - ``candidates`` = 24: vertices re-scored by their whole path's gain;
+    - ``replan_mm`` = 30: the map is updated and the goal re-chosen every 30 mm (the
+      cheap goal rule allows replanning twice as often as the paper's 6 cm).
+    """
+
+    name = "gain-rate"
+    replan = True
+    offset_mm = 10.0
+    candidates = 24
+    replan_mm: float | None = 30.0
+
+    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
+        world = ctx.world
+        if ctx.occupancy is None or ctx.observed is None:
+            raise ValueError(f"{self.name} needs the map occupancy and the observed mask")
+        vq = ctx.config.map.lattice_mm**3
+        weights = unobserved_weights(ctx.occupancy, ctx.observed, vq)
+        gain = np.asarray(world.incidence @ weights).ravel()
+        dist, pred = csgraph.dijkstra(
+            world.graph.matrix(world.edge_lengths_mm),
+            directed=True,
+            indices=current,
+            return_predecessors=True,
+        )
+        score = gain / (dist + self.offset_mm)
+        score[~np.isfinite(dist) | (gain <= 0)] = -1.0
+        score[current] = -1.0
+        order = np.argsort(-score, kind="stable")[: self.candidates]
+        order = order[score[order] > 0]
+        if len(order) == 0:
+            return [current], current
+        best, best_rate, best_path = -1, -1.0, [current]
+        for v in order.tolist():
+            path = _unwind(pred, current, v)
+            rate = path_new_volume(world.incidence, path[1:], weights) / (dist[v] + self.offset_mm)
+            if rate > best_rate + 1e-12:
+                best, best_rate, best_path = v, rate, path
+        return best_path, best
+
+
+def _unwind(pred: NDArray[np.int32], source: int, target: int) -> list[int]:
+    path = [int(target)]
+    while path[-1] != source:
+        path.append(int(pred[path[-1]]))
+    path.reverse()
+    return path
