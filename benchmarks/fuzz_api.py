@@ -1,8 +1,9 @@
 """Schemathesis against the live OpenAPI spec of a real local server: no 5xx allowed.
 
 Starts ``anatomap serve`` (tokens on, one worker, a tiny scenario), then runs the
-``schemathesis run`` CLI with the ``not_a_server_error`` check (plus any extra arguments
-given here), and prints its summary. Exit status is schemathesis's.
+``schemathesis run`` CLI with the ``not_a_server_error`` check over every phase
+(examples, coverage, fuzzing, stateful), and prints its summaries. Extra arguments
+replace the phase selection. Exit status is the worst of schemathesis's.
 
     python benchmarks/fuzz_api.py [--max-examples 50] [extra schemathesis args...]
 """
@@ -40,7 +41,7 @@ def main() -> int:
             ANATOMAP_MAX_UPLOAD_BYTES=str(1 << 20),
         ).start()
         try:
-            cmd = [
+            base = [
                 exe,
                 "run",
                 f"{server.url}/openapi.json",
@@ -53,18 +54,34 @@ def main() -> int:
                 "--request-timeout",
                 "60",
                 "--workers",
-                "2",
+                "1",
                 "--seed",
                 "1",
-                *extra,
             ]
-            print("$", " ".join(cmd), flush=True)
-            status = subprocess.call(cmd, cwd=tmp)  # its example database stays in tmp
+            # The coverage phase trips a CPython 3.11.7 bug inside hypothesis ("AST
+            # constructor recursion depth mismatch") on GET /jobs/{job_id} when it runs
+            # after the others, so that operation's coverage cases get their own run.
+            runs = [
+                ["--phases", "examples,fuzzing,stateful"],
+                ["--phases", "coverage", "--exclude-operation-id", "read_job"],
+                ["--phases", "coverage", "--include-operation-id", "read_job"],
+            ]
+            if extra:
+                runs = [extra]
+            status = 0
+            for run in runs:
+                cmd = [*base, *run]
+                print("$", " ".join(cmd), flush=True)
+                # its example database stays in tmp
+                status = max(status, subprocess.call(cmd, cwd=tmp))
         finally:
             server.stop()
             log = (data / "server.log").read_text() if (data / "server.log").exists() else ""
             if "Traceback" in log:
-                print("server log has tracebacks:\n" + log[-4000:])
+                kept = Path(tempfile.gettempdir()) / "anatomap-fuzz-server.log"
+                kept.write_text(log)
+                print(f"server log has tracebacks (kept in {kept}):")
+                print(log[log.index("Traceback") :][:6000])
     return status
 
 
