@@ -49,9 +49,8 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
         raise ConfigError(
             f"map.hinges has {hinges} hinges; this server allows at most {settings.max_hinges}"
         )
-    if config.map.lattice_mm < _MIN_LATTICE_MM:
-        raise ConfigError(f"map.lattice_mm must be at least {_MIN_LATTICE_MM} mm on this server")
     n_vertices = int(manifest.get("counts", {}).get("vertices", 0))
+    _check_work(settings, config, manifest, n_vertices)
     if body.start_vertex is not None and body.start_vertex >= n_vertices:
         raise ConfigError(
             f"start_vertex {body.start_vertex} is out of range: scenario "
@@ -64,6 +63,39 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
         "seed": body.seed,
         "config": json.loads(json.dumps(config.to_dict())),
     }
+
+
+def _check_work(
+    settings: Settings, config: EpisodeConfig, manifest: dict[str, Any], n_vertices: int
+) -> None:
+    """Refuse parameters whose sensing geometry would not fit a worker: the query lattice
+    over the scenario's anatomy box, and vertex × cone × lattice pairs (an estimate from
+    the cone volume) — these set the memory and time of a job."""
+    lattice = config.map.lattice_mm
+    if lattice < _MIN_LATTICE_MM:
+        raise ConfigError(f"map.lattice_mm must be at least {_MIN_LATTICE_MM} mm on this server")
+    try:
+        lo, hi = (list(map(float, corner)) for corner in manifest["anatomy_box_mm"])
+        size = [max(h - low, 0.0) for low, h in zip(lo, hi, strict=True)]
+    except (KeyError, TypeError, ValueError):
+        return  # no box in the manifest: the planner will say what is wrong
+    points = math.prod(math.ceil(d / lattice) for d in size)
+    if points > settings.max_lattice_points:
+        raise ConfigError(
+            f"map.lattice_mm = {lattice} gives {points} lattice points over this scenario's "
+            f"anatomy box; this server allows {settings.max_lattice_points} (use a coarser "
+            "lattice)"
+        )
+    depth = config.sensor.depth_mm
+    cone_mm3 = math.pi * (depth * config.sensor.tan_half_angle) ** 2 * depth / 3.0
+    pairs = n_vertices * min(cone_mm3, math.prod(size)) / lattice**3
+    if pairs > settings.max_sensing_pairs:
+        raise ConfigError(
+            f"sensor depth {depth} mm / half-angle {config.sensor.half_angle_deg}° with "
+            f"map.lattice_mm = {lattice} means about {pairs:.3g} pose-point pairs on this "
+            f"scenario; this server allows {settings.max_sensing_pairs:.3g} (use a smaller "
+            "cone or a coarser lattice)"
+        )
 
 
 def enqueue(

@@ -55,6 +55,12 @@ class Settings(BaseSettings):
     max_hinges: int = Field(
         default=20000, gt=0, description="Cap on the hinge count of a job's map."
     )
+    max_lattice_points: int = Field(
+        default=300_000, gt=0, description="Cap on a job's query-lattice size."
+    )
+    max_sensing_pairs: float = Field(
+        default=5e7, gt=0, description="Cap on a job's estimated vertex × cone-point pairs."
+    )
     poll_interval_s: float = Field(
         default=0.1, gt=0, description="How often SSE and MCAP tails poll."
     )

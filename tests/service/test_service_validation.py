@@ -35,6 +35,8 @@ def server(tmp_path_factory):
         ({"map": {"hinges": 7}}, 422),
         ({"map": {"hinges": [100, 100, 100]}}, 422),
         ({"map": {"lattice_mm": 0.01}}, 422),
+        ({"map": {"lattice_mm": 0.6}}, 422),
+        ({"map": {"lattice_mm": 1.7}, "sensor": {"depth_mm": 1e4, "half_angle_deg": 89}}, 422),
         ({"stop": {"max_iterations": 10**6}}, 422),
         ({"stop": {"detection_target": "all"}}, 422),
         ({"sensor": {"depth_mm": "deep"}}, 422),
