@@ -79,9 +79,21 @@ def run_job(spec: dict[str, Any]) -> Outcome:
         from planner.errors import AnatomapError
 
         if isinstance(exc, AnatomapError):
-            return _failed(str(exc))
+            return _failed(_hide_paths(str(exc), spec))
         tb = traceback.format_exc(limit=8)
         return _failed(f"internal error: {type(exc).__name__}: {exc}\n{tb}")
+
+
+def _hide_paths(message: str, spec: dict[str, Any]) -> str:
+    """Error messages name files; show the client's upload names, not server paths."""
+    params = spec.get("params", {})
+    upload_dir = params.get("upload_dir")
+    if upload_dir:
+        for field, filename in (params.get("filenames") or {}).items():
+            name = params.get(f"{field}_name")
+            if name:
+                message = message.replace(str(Path(upload_dir) / name), filename)
+    return message
 
 
 def _failed(reason: str) -> Outcome:
@@ -221,9 +233,10 @@ def _run_ingest(spec: dict[str, Any], files: JobFiles) -> Outcome:
     finally:
         shutil.rmtree(upload_dir, ignore_errors=True)
     data = _plain(dataclasses.asdict(result) if _is_instance(result) else vars(result))
+    data.pop("path", None)  # a server path; the scenario is /scenarios/<scenario_id>
     write_json_atomic(files.result, data)
     append_event(files.events, {"type": "ingested", "scenario_id": data.get("scenario_id")})
-    summary = {k: data.get(k) for k in ("scenario_id", "path", "skipped")}
+    summary = {k: data.get(k) for k in ("scenario_id", "skipped", "seconds", "counts")}
     return {"state": "succeeded", "error": None, "summary": summary}
 
 

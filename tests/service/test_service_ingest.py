@@ -42,3 +42,27 @@ def test_upload_ingest_then_sense(make_server, tmp_path) -> None:
         assert bad.status_code == 422
         assert "volume-9.nii" in bad.json()["detail"] and "truncated" in bad.json()["detail"]
         assert str(server.data_dir) not in bad.json()["detail"]
+
+
+def test_ingest_failure_reports_the_pipeline_message(make_server, tmp_path) -> None:
+    import nibabel as nib
+    import numpy as np
+
+    ((volume, segmentation),) = write_phantoms(tmp_path / "phantoms", 1, 5)
+    seg = nib.load(segmentation)
+    empty = tmp_path / "segmentation-7.nii"
+    nib.save(nib.Nifti1Image(np.zeros(seg.shape, np.uint8), seg.affine, seg.header), empty)
+    server = make_server("ingest-bad")
+    with server.client() as c:
+        files = {
+            "volume": ("volume-7.nii", volume.read_bytes()),
+            "segmentation": ("segmentation-7.nii", empty.read_bytes()),
+        }
+        resp = c.post("/scenarios", files=files)
+        assert resp.status_code == 202, resp.text
+        events = follow(c, resp.json()["id"])
+        final = events[-1]["data"]
+        assert final["state"] == "failed", final
+        assert "segmentation-7.nii" in final["error"], final["error"]
+        assert str(server.data_dir) not in final["error"]
+        assert not any((server.data_dir / "uploads").iterdir())
