@@ -35,6 +35,9 @@ services:
     <<: *image
     profiles: ["dask"]
     command: ["dask", "worker", "tcp://scheduler:8786", "--nthreads", "1"]
+    environment:
+      OMP_NUM_THREADS: "1"
+      OPENBLAS_NUM_THREADS: "1"
     depends_on:
       - scheduler
     volumes:
