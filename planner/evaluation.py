@@ -116,7 +116,14 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
     n = workers or os.cpu_count() or 1
     if n <= 1:
         return None
-    return ProcessPoolExecutor(max_workers=n)
+    return ProcessPoolExecutor(max_workers=n, initializer=_single_threaded_blas)
+
+
+def _single_threaded_blas() -> None:
+    """One BLAS thread per worker process: the workers already fill the cores."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
 
 
 _SCENARIOS: dict[ScenarioSource, Scenario] = {}
