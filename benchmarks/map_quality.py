@@ -21,7 +21,9 @@ from planner.synthetic import make_synthetic
 from planner.world import World
 
 
-def full_scan_auprc(world: World, chunk_vertices: int = 24) -> tuple[float, float, int]:
+def full_scan_auprc(
+    world: World, chunk_vertices: int = 24, per_tumor: list | None = None
+) -> tuple[float, float, int]:
     m = world.new_map()
     observed = np.zeros(len(world.query_points_mm), dtype=bool)
     order = np.lexsort(
@@ -41,6 +43,10 @@ def full_scan_auprc(world: World, chunk_vertices: int = 24) -> tuple[float, floa
         t_update += time.perf_counter() - t0
         updates += 1
     p, _ = m.predict(world.eval_phi)
+    if per_tumor is not None:
+        for t in world.scenario.tumors:
+            inside, _ = m.predict_points(t.points_mm)
+            per_tumor.append((t.equivalent_diameter_mm, float(inside.mean())))
     return auprc(world.scenario.anatomy.eval_labels, p), 1e3 * t_update / max(updates, 1), updates
 
 
@@ -49,8 +55,8 @@ def main() -> None:
     ap.add_argument("--layouts", type=int, default=2)
     ap.add_argument("--factors", type=float, nargs="+", default=[0.5, 0.8, 1.0, 1.3])
     ap.add_argument("--updates", nargs="+", default=["coupled", "diagonal"])
-    ap.add_argument("--truncate", type=float, default=2.5)
-    ap.add_argument("--lattice", type=float, default=3.0)
+    ap.add_argument("--truncate", type=float, default=2.0)
+    ap.add_argument("--lattice", type=float, default=4.0)
     ap.add_argument("--prior", type=float, default=10.0)
     ap.add_argument("--em", type=int, default=2)
     args = ap.parse_args()
@@ -68,13 +74,17 @@ def main() -> None:
                     em_iterations=args.em,
                 )
             )
-            scores, times = [], []
+            scores, times, tumors = [], [], []
             for scn in scenarios:
                 w = World(scn, cfg)
-                a, t, _ = full_scan_auprc(w)
+                a, t, _ = full_scan_auprc(w, per_tumor=tumors)
                 scores.append(a)
                 times.append(t)
             ell = World(scenarios[0], cfg).new_map().length_scale_mm
+            by_size = {}
+            for lo, hi in ((0, 15), (15, 22), (22, 60)):
+                sel = [p for d, p in tumors if lo <= d < hi]
+                by_size[f"{lo}-{hi}mm"] = round(float(np.mean(sel)), 3) if sel else None
             row = {
                 "update": update,
                 "length_scale_factor": f,
@@ -82,11 +92,13 @@ def main() -> None:
                 "auprc_mean": float(np.mean(scores)),
                 "auprc": [round(s, 3) for s in scores],
                 "update_ms": float(np.mean(times)),
+                "mean_p_inside_tumor_by_diameter": by_size,
             }
             rows.append(row)
             print(
                 f"{update:9s} f={f:4.2f} ell={ell:5.2f} mm  AUPRC {np.mean(scores):.3f} "
-                f"{row['auprc']}  update {np.mean(times):6.1f} ms",
+                f"{row['auprc']}  update {np.mean(times):6.1f} ms  "
+                f"mean P inside tumors by diameter {by_size}",
                 flush=True,
             )
     print(json.dumps({"rows": rows}))
