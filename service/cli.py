@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "service.commands.ingest",
     "service.commands.scenarios",
     "service.commands.phantoms",
+    "service.commands.demo",
 ]
 
 
