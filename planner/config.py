@@ -156,8 +156,8 @@ class StopConfig:
     detection_target: float = 0.95
     max_length_mm: float = 6000.0
     max_iterations: int = 400
-    map_residual_mm3: float = 1000.0
-    map_cone_mm3: float = 100.0
+    map_residual_mm3: float = 15000.0
+    map_cone_mm3: float = 1000.0
 
     def __post_init__(self) -> None:
         if self.rule not in ("oracle", "map"):

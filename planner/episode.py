@@ -295,6 +295,7 @@ def run_episode(
             detected=ep.detected,
             occupancy=ep.occ,
             observed=ep.observed,
+            ei=ep.ei,
         )
         path, goal = planner.next_path(ctx, ep.current)
         t_search = (time.perf_counter() - t0) * 1e3
@@ -420,6 +421,7 @@ def planning_snapshot(
         detected=ep.detected,
         occupancy=ep.occ,
         observed=ep.observed,
+        ei=ep.ei,
     )
     paths: dict[str, list[int]] = {}
     goals: dict[str, int] = {}

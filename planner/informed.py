@@ -23,12 +23,14 @@ the three, using only the map, the observed mask and the geometry (no ground tru
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from planner.methods import PlanContext, Planner
+from planner.methods import PlanContext, Planner, _ei_cost
 
 __all__ = [
     "GainRate",
@@ -40,7 +42,11 @@ __all__ = [
 
 
 def unobserved_weights(
-    occupancy: NDArray[np.floating], observed: NDArray[np.bool_], point_volume_mm3: float
+    occupancy: NDArray[np.floating],
+    observed: NDArray[np.bool_],
+    point_volume_mm3: float,
+    *,
+    base_rate: float = 0.5,
 ) -> NDArray[np.float64]:
     """Expected tumor volume each lattice point would add if sensed now (mm³).
 
@@ -54,8 +60,24 @@ def unobserved_weights(
     -------
     (Q,) float64 — ``v_q μ(q)`` where unobserved, 0 where observed.
     """
-    w = np.asarray(occupancy, dtype=np.float64) * float(point_volume_mm3)
+    mu = np.asarray(occupancy, dtype=np.float64)
+    if base_rate != 0.5:
+        mu = calibrate(mu, base_rate)
+    w = mu * float(point_volume_mm3)
     return np.where(np.asarray(observed, dtype=bool), 0.0, w)
+
+
+def calibrate(occupancy: NDArray[np.floating], base_rate: float) -> NDArray[np.float64]:
+    """Replace the map's prior odds (1 : 1, μ = ½ where nothing is known) by a base rate.
+
+    ``logit μ' = logit μ + logit ρ``: the map's posterior odds are its likelihood ratio
+    times its prior odds of 1, so this swaps in prior odds ``ρ : (1 − ρ)``. ``ρ = ½``
+    is the identity. Unexplored tissue then counts ``ρ``, tissue next to a found tumor
+    close to 1.
+    """
+    mu = np.clip(np.asarray(occupancy, dtype=np.float64), 1e-12, 1 - 1e-12)
+    z = np.log(mu / (1 - mu)) + math.log(base_rate / (1 - base_rate))
+    return np.asarray(1.0 / (1.0 + np.exp(-z)), dtype=np.float64)
 
 
 def expected_new_volume(
@@ -132,13 +154,19 @@ class GainRate(Planner):
     offset_mm = 10.0
     candidates = 24
     replan_mm: float | None = 30.0
+    base_rate = 0.01
+    path_cost = "shortest"
+    weight = "mass"
 
     def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
         world = ctx.world
         if ctx.occupancy is None or ctx.observed is None:
             raise ValueError(f"{self.name} needs the map occupancy and the observed mask")
         vq = ctx.config.map.lattice_mm**3
-        weights = unobserved_weights(ctx.occupancy, ctx.observed, vq)
+        if self.weight == "ei":  # the paper's EI, summed over the unsensed part of a cone
+            weights = np.where(ctx.observed, 0.0, ctx.ei if ctx.ei is not None else 0.0) * vq
+        else:
+            weights = unobserved_weights(ctx.occupancy, ctx.observed, vq, base_rate=self.base_rate)
         gain = np.asarray(world.incidence @ weights).ravel()
         dist, pred = csgraph.dijkstra(
             world.graph.matrix(world.edge_lengths_mm),
@@ -153,10 +181,19 @@ class GainRate(Planner):
         order = order[score[order] > 0]
         if len(order) == 0:
             return [current], current
+        if self.path_cost == "ei":  # the paper's edge cost U = dist + λ U_EI
+            _, pred = csgraph.dijkstra(
+                world.graph.matrix(world.edge_lengths_mm + _ei_cost(ctx)),
+                directed=True,
+                indices=current,
+                return_predecessors=True,
+            )
         best, best_rate, best_path = -1, -1.0, [current]
+        pos = world.positions_mm
         for v in order.tolist():
             path = _unwind(pred, current, v)
-            rate = path_new_volume(world.incidence, path[1:], weights) / (dist[v] + self.offset_mm)
+            length = float(np.linalg.norm(np.diff(pos[path], axis=0), axis=1).sum())
+            rate = path_new_volume(world.incidence, path[1:], weights) / (length + self.offset_mm)
             if rate > best_rate + 1e-12:
                 best, best_rate, best_path = v, rate, path
         return best_path, best

@@ -44,6 +44,8 @@ class PlanContext:
     occupancy: NDArray[np.float64] | None = None
     #: (Q,) bool: lattice points already inside a sensed cone.
     observed: NDArray[np.bool_] | None = None
+    #: (Q,) expected improvement at the query lattice.
+    ei: NDArray[np.float64] | None = None
 
 
 def choose_goal(world: World, g: NDArray[np.float64], current: int) -> int:
