@@ -8,7 +8,7 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
-from fastapi.sse import ServerSentEvent
+from fastapi.sse import KEEPALIVE_COMMENT, format_sse_event
 
 from service.eventlog import TERMINAL_STATES, EventTail
 from service.jobfiles import JobFiles
@@ -18,46 +18,56 @@ from service.mcaplog import size_path
 __all__ = ["mcap_tail", "sse_events"]
 
 _DB_CHECK_EVERY_S = 2.0
+_KEEPALIVE_S = 15.0
+
+
+def _frame(event_id: int | None, event: dict[str, Any]) -> bytes:
+    return format_sse_event(
+        data_str=json.dumps(event, separators=(",", ":")),
+        event=str(event.get("type", "message")),
+        id=None if event_id is None else str(event_id),
+    )
+
+
 _CHUNK = 1 << 20
 
 
 async def sse_events(
     files: JobFiles, store: JobStore, job_id: str, after: int, poll_s: float
-) -> AsyncIterator[ServerSentEvent]:
+) -> AsyncIterator[bytes]:
     """Every event after id ``after``, then new ones as they are appended, until the job's
-    terminal state event. Event ids are line numbers of the log, so a client resumes with
-    ``Last-Event-ID``; a finished job replays its log and the stream ends."""
+    terminal state event, as ``text/event-stream`` bytes. Event ids are line numbers of
+    the log, so a client resumes with ``Last-Event-ID``; a finished job replays its log
+    and the stream ends. A comment line keeps idle connections alive."""
     tail = EventTail(files.events, after)
-    idle_s = 0.0
+    idle_s = quiet_s = 0.0
     while True:
         events = tail.poll()  # a stat, plus a small read when the log grew
         for event_id, event in events:
-            yield ServerSentEvent(
-                raw_data=json.dumps(event, separators=(",", ":")),
-                event=str(event.get("type", "message")),
-                id=str(event_id),
-            )
+            yield _frame(event_id, event)
         if tail.finished:
             return
         if events:
-            idle_s = 0.0
+            idle_s = quiet_s = 0.0
             continue
         idle_s += poll_s
+        quiet_s += poll_s
+        if quiet_s >= _KEEPALIVE_S:
+            quiet_s = 0.0
+            yield KEEPALIVE_COMMENT
         if idle_s >= _DB_CHECK_EVERY_S:
             idle_s = 0.0
             job = await asyncio.to_thread(store.get, job_id)
             if job is not None and job.state in TERMINAL_STATES:
                 # The database is final but the log lacks the terminal line (a crash
                 # between the two writes): read once more, then say so ourselves.
-                for event_id, event in await asyncio.to_thread(tail.poll):
-                    yield ServerSentEvent(
-                        raw_data=json.dumps(event), event=str(event.get("type")), id=str(event_id)
-                    )
+                for event_id, event in tail.poll():
+                    yield _frame(event_id, event)
                 if not tail.finished:
                     data: dict[str, Any] = {"type": "state", "state": job.state}
                     if job.error:
                         data["error"] = job.error
-                    yield ServerSentEvent(raw_data=json.dumps(data), event="state")
+                    yield _frame(None, data)
                 return
         await asyncio.sleep(poll_s)
 

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from fastapi.responses import FileResponse, StreamingResponse
-from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from service.deps import DispatcherDep, JobStoreDep, SettingsDep
 from service.errors import JobConflict, JobNotFound
@@ -103,20 +101,31 @@ def _after(last_event_id: str | None) -> int:
     return -1
 
 
-@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=_404)
+_SSE_DOC = {
+    200: {
+        "description": "``text/event-stream``: ``state`` and ``iteration`` events, JSON data",
+        "content": {"text/event-stream": {"schema": {"type": "string"}}},
+    },
+    **_404,
+}
+
+
+@router.get("/{job_id}/events", response_class=StreamingResponse, responses=_SSE_DOC)
 async def job_events(
     job: JobDep,
     settings: SettingsDep,
     store: JobStoreDep,
     last_event_id: Annotated[str | None, Header(max_length=32)] = None,
-) -> AsyncIterator[ServerSentEvent]:
+) -> StreamingResponse:
     """Server-Sent Events: ``state`` events and one ``iteration`` event per planning
     iteration; ids are event-log line numbers (resume with ``Last-Event-ID``)."""
     files = JobFiles.of(settings.jobs_dir, job.id)
-    async for event in sse_events(
-        files, store, job.id, _after(last_event_id), settings.poll_interval_s
-    ):
-        yield event
+    body = sse_events(files, store, job.id, _after(last_event_id), settings.poll_interval_s)
+    return StreamingResponse(
+        body,
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
 
 
 @router.get(

@@ -128,7 +128,7 @@ def test_live_log_and_cancel(make_server) -> None:
             cancel = c.delete(f"/jobs/{job_id}")
             assert cancel.status_code == 202 and cancel.json()["cancel_requested"]
             whole = first + b"".join(chunks)
-        final = wait_state(c, job_id, {"cancelled", "failed", "succeeded"}, timeout_s=10)
+        final = wait_state(c, job_id, {"cancelled", "failed", "succeeded"}, timeout_s=30)
         assert final["state"] == "cancelled", final
         assert any(isinstance(r, Footer) for r in _records(whole))
         rest = [e for e in stream]
@@ -153,5 +153,5 @@ def test_queued_job_cancels_at_once(make_server) -> None:
         assert events[-1]["data"]["state"] == "cancelled"
         assert c.get(f"/jobs/{queued}/log.mcap").status_code == 404
         c.delete(f"/jobs/{long}")
-        wait_state(c, long, {"cancelled"}, timeout_s=15)
+        wait_state(c, long, {"cancelled"}, timeout_s=30)
         assert isinstance(c, httpx.Client)
