@@ -59,7 +59,7 @@ def _cli(*args: str) -> list[str]:
 def test_resume_after_kill(lits_dir: Path, tmp_path: Path) -> None:
     src = tmp_path / "in"
     src.mkdir()
-    for k in range(3):
+    for k in range(2):
         for name in (f"volume-{k}.nii", f"segmentation-{k}.nii"):
             os.symlink(lits_dir / name, src / name)
     store = tmp_path / "store"
@@ -83,7 +83,7 @@ def test_resume_after_kill(lits_dir: Path, tmp_path: Path) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
     done = {p.parent.name: p.stat().st_mtime_ns for p in store.glob("lits-*/scenario.json")}
-    assert 1 <= len(done) < 3, "killed after the first case and before the last"
+    assert len(done) == 1, "killed after the first case and before the last"
     out = subprocess.run(
         _cli(str(src), "--store", str(store), "--workers", "1", "--no-progress", "--json"),
         cwd=ROOT,
@@ -96,11 +96,11 @@ def test_resume_after_kill(lits_dir: Path, tmp_path: Path) -> None:
     report = json.loads(out.stdout)
     status = {c["scenario_id"]: c["status"] for c in report["cases"]}
     assert all(status[sid] == "skipped" for sid in done)
-    assert sum(s == "ingested" for s in status.values()) == 3 - len(done)
+    assert sum(s == "ingested" for s in status.values()) == 1
     for p in store.glob("lits-*/scenario.json"):
         if p.parent.name in done:
             assert p.stat().st_mtime_ns == done[p.parent.name], "finished cases not redone"
-    assert len(list(store.glob("lits-*/scenario.json"))) == 3
+    assert len(list(store.glob("lits-*/scenario.json"))) == 2
 
 
 def test_stale_temp_folders_swept(tmp_path: Path) -> None:

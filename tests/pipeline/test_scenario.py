@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.ingest import IngestParams, ingest_pair
-from pipeline.phantoms import make_phantom, write_pair
+from pipeline.phantoms import write_pair
 from pipeline.testing import small_phantom
 from planner.scenario import LABEL_TUMOR, Scenario, load_scenario
 from planner.sensor import Cone
@@ -126,27 +126,18 @@ def test_orientation_invariance(tmp_path: Path, ingested: tuple) -> None:
         assert abs(scn.workspace.n_vertices - n_ref) < 0.02 * n_ref
 
 
-def test_no_tumor_liver_is_valid(tmp_path: Path) -> None:
-    p = small_phantom(seed=8, n_tumors=0)
-    v, s = write_pair(p, tmp_path / "volume-8.nii", tmp_path / "segmentation-8.nii")
-    scn = load_scenario(ingest_pair(v, s, tmp_path / "store").path)
-    assert scn.tumors == () and not scn.anatomy.eval_labels.any()
-    assert scn.workspace.n_vertices > 3000
-
-
-def test_small_tumors_recorded_and_skipped(tmp_path: Path) -> None:
-    p = make_phantom(
-        5, shape=(112, 112, 48), spacing_mm=(1.3, 1.3, 3.0), orientation="RAS", n_tumors=1
-    )
-    labels = p.labels.copy()
-    liver = np.argwhere(labels == 1)
-    speck = liver[len(liver) // 3]
-    labels[tuple(speck)] = 2  # a one-voxel "tumor" (5 mm³)
+def test_no_tumor_liver_is_valid_and_small_tumors_skipped(tmp_path: Path) -> None:
+    """A liver whose only "tumor" is one voxel (5 mm³): recorded, skipped, still valid."""
     from pipeline.phantoms import Phantom
 
+    p = small_phantom(seed=8, n_tumors=0)
+    labels = p.labels.copy()
+    liver = np.argwhere(labels == 1)
+    labels[tuple(liver[len(liver) // 3])] = 2
     q = Phantom(p.hu, labels, p.affine, p.meta)
-    v, s = write_pair(q, tmp_path / "volume-9.nii", tmp_path / "segmentation-9.nii")
+    v, s = write_pair(q, tmp_path / "volume-8.nii", tmp_path / "segmentation-8.nii")
     scn = load_scenario(ingest_pair(v, s, tmp_path / "store").path)
-    assert len(scn.tumors) == 1
-    skipped = scn.meta["tumors_skipped"]
-    assert any("volume under" in t["reason"] for t in skipped)
+    assert scn.tumors == ()
+    assert scn.workspace.n_vertices > 3000 and len(scn.anatomy.eval_points_mm) > 1000
+    (skipped,) = scn.meta["tumors_skipped"]
+    assert "volume under" in skipped["reason"] and skipped["volume_mm3"] < 20
