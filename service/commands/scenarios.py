@@ -1,4 +1,4 @@
-"""``anatomap scenarios list`` / ``anatomap scenarios show ID``: browse a scenario store."""
+"""``anatomap scenarios list`` / ``show ID`` / ``export ID FILE``: browse a scenario store."""
 
 from __future__ import annotations
 
@@ -40,6 +40,12 @@ def register(subparsers: Any) -> None:
     show = sub.add_parser("show", help="the manifest of one scenario (JSON)")
     add_store_argument(show)
     show.add_argument("id", help="scenario id")
+    export = sub.add_parser(
+        "export", help="write a scenario's organ surface as STL, OBJ or PLY (by extension)"
+    )
+    add_store_argument(export)
+    export.add_argument("id", help="scenario id")
+    export.add_argument("out", help="output mesh file (.stl, .obj or .ply)")
     parser.set_defaults(func=run)
 
 
@@ -56,11 +62,34 @@ def _row(m: dict[str, Any]) -> tuple[str, ...]:
     )
 
 
+def _export(store: Path, scenario_id: str, out: Path) -> int:
+    import trimesh
+
+    from planner.errors import ConfigError, ScenarioError, ScenarioNotFound
+    from planner.scenario import load_scenario, scenario_dir
+
+    if out.suffix.lower() not in {".stl", ".obj", ".ply"}:
+        raise ConfigError(f"{out}: choose a .stl, .obj or .ply file name")
+    path = scenario_dir(store, scenario_id)
+    if not path.is_dir():
+        raise ScenarioNotFound(f"{store}: no scenario {scenario_id!r}")
+    scn = load_scenario(path)
+    if scn.surface is None:
+        raise ScenarioError(f"{path}: this scenario has no surface mesh")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    mesh = trimesh.Trimesh(scn.surface.vertices_mm, scn.surface.faces, process=False)
+    mesh.export(out)
+    print(f"{out}: {len(mesh.faces)} faces, world RAS+ mm")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from planner.errors import ScenarioNotFound
     from planner.scenario import list_scenarios, read_manifest, scenario_dir
 
     store = args.store or default_store()
+    if args.action == "export":
+        return _export(store, args.id, Path(args.out))
     if args.action == "show":
         path = scenario_dir(store, args.id)
         if not path.is_dir():

@@ -47,6 +47,13 @@ def test_scenarios_list_and_show(
     assert manifest["meta"]["inputs"][0]["file"] == "volume-5.nii"
     assert scenarios.main(["show", "no-such-id", "--store", str(store)]) == 2
     assert "no scenario" in capsys.readouterr().err
+    import trimesh
+
+    for ext in ("stl", "obj"):
+        out = tmp_path / f"liver.{ext}"
+        assert scenarios.main(["export", res.scenario_id, str(out)]) == 0
+        mesh = trimesh.load(out, force="mesh")
+        assert mesh.is_watertight and mesh.volume > 0
 
 
 def test_ingest_command_spacing_option(
