@@ -107,6 +107,7 @@ class Dispatcher:
         self._wakeup = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._loop_ref: asyncio.AbstractEventLoop | None = None
+        self._stopping = False
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -138,6 +139,7 @@ class Dispatcher:
     async def stop(self) -> None:
         """Graceful shutdown: stop dispatching, put running jobs back in the queue (this
         does not count as an attempt), and stop the local workers instead of waiting."""
+        self._stopping = True
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -221,6 +223,8 @@ class Dispatcher:
         task.add_done_callback(self._completions.discard)
 
     async def _complete(self, job: Job, future: asyncio.Future[Any]) -> None:
+        if self._stopping:  # shutting down: stop() has already re-queued the job
+            return
         try:
             try:
                 outcome = future.result()

@@ -25,3 +25,6 @@ def make_server(tmp_path: Path) -> Iterator:
     yield factory
     for server in servers:
         server.stop()
+    for server in servers:  # no request may have crashed inside the server
+        log = server.log_path.read_text() if server.log_path.exists() else ""
+        assert "Traceback" not in log, log[log.index("Traceback") :][:3000]
