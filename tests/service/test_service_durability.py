@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import time
 
+import pytest
+
 from service.testing import Server, follow, submit, wait_state
 
 LONG = {"stop": {"detection_target": 1.0, "max_iterations": 40, "max_length_mm": 100000.0}}
@@ -98,3 +100,22 @@ def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None
         assert final["state"] == "succeeded" and final["attempts"] == 1, final
         states = [e["data"]["state"] for e in follow(c, job_id) if e["event"] == "state"]
         assert states == ["queued", "running", "queued", "running", "succeeded"]
+
+
+@pytest.mark.slow
+def test_a_killed_worker_process_is_replaced_and_the_job_rerun(make_server) -> None:
+    server: Server = make_server("worker-death", ANATOMAP_WORKERS="1")
+    with server.client() as c:
+        job_id = submit(c, "tiny-0-0", seed=9, **LONG).json()["id"]
+        for _ in follow_until_iteration(c, job_id):
+            break
+        assert server.proc is not None
+        for pid in _children(server.proc.pid):
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if b"spawn_main" in f.read():  # a pool worker, not the resource tracker
+                    os.kill(pid, 9)
+        final = wait_state(c, job_id, {"succeeded", "failed"}, timeout_s=120)
+        assert final["state"] == "succeeded" and final["attempts"] == 2, final
+        states = [e["data"]["state"] for e in follow(c, job_id) if e["event"] == "state"]
+        assert states == ["queued", "running", "queued", "running", "succeeded"]
+        assert submit(c, "tiny-0-0", seed=10).status_code == 202  # the new pool works
