@@ -66,6 +66,12 @@ class MapConfig:
         Spacing of the observation/query lattice the sensor samples and EI is evaluated on.
     cg_rtol : float
         Relative residual at which the coupled update's conjugate gradients stop.
+    repeat_observations : bool
+        True (the paper): every sensing step's points go to the map, so a point seen by
+        k steps counts k times (as weight k). False: a point enters the map once, the
+        first time it is seen (a noiseless sensor teaches nothing new the second time);
+        then EI at observed points cannot decay by re-sensing, and the global-argmax
+        goal can oscillate between two vertices forever.
     """
 
     hinges: tuple[int, int, int] = (17, 17, 12)
@@ -76,6 +82,7 @@ class MapConfig:
     em_iterations: int = 2
     lattice_mm: float = 4.0
     cg_rtol: float = 1e-4
+    repeat_observations: bool = True
 
     def __post_init__(self) -> None:
         if len(self.hinges) != 3 or any(int(h) < 2 for h in self.hinges):

@@ -157,9 +157,12 @@ class _Episode:
         """Sense at poses (with cumulative arc length each); True if the target was met."""
         undetected = np.flatnonzero(self.world.tumor_reachable & ~self.detected)
         res = self.world.sense(apexes, axes, undetected)
-        new = res.observed[~self.observed[res.observed]]
-        self.observed[new] = True
-        self.pending.append(new)
+        seen = res.observed
+        if not self.config.map.repeat_observations:
+            seen = np.unique(seen)
+            seen = seen[~self.observed[seen]]
+        self.observed[seen] = True
+        self.pending.append(seen)
         for arc, hits in zip(arcs, res.tumor_hits, strict=True):
             if len(hits):
                 self.detected[hits] = True
@@ -171,11 +174,20 @@ class _Episode:
         return False
 
     def update_map(self) -> int:
-        new = np.concatenate(self.pending) if self.pending else np.zeros(0, np.int64)
+        """Feed the map what was sensed since the last update; returns the point count.
+
+        A lattice point seen by k sensing steps enters once with weight k (identical to
+        k copies of the observation, at the cost of one).
+        """
+        seen = np.concatenate(self.pending) if self.pending else np.zeros(0, np.int64)
         self.pending = []
-        if len(new):
-            self.map.update(self.world.phi[new], self.world.query_labels[new])
-        return len(new)
+        if not len(seen):
+            return 0
+        ids, counts = np.unique(seen, return_counts=True)
+        self.map.update(
+            self.world.phi[ids], self.world.query_labels[ids], weights=counts.astype(np.float64)
+        )
+        return int(counts.sum())
 
     def evaluate_ei(self) -> tuple[float, float]:
         t0 = time.perf_counter()

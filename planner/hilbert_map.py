@@ -126,12 +126,21 @@ class HilbertMap:
         return sparse.csr_matrix((vals, (rows, cols)), shape=(len(pts), self.n_hinges))
 
     # ------------------------------------------------------------------ update
-    def update(self, phi: sparse.csr_matrix, labels: NDArray[np.bool_]) -> None:
-        """Absorb observations: feature rows ``phi`` (n, M) with binary ``labels`` (n,)."""
+    def update(
+        self,
+        phi: sparse.csr_matrix,
+        labels: NDArray[np.bool_],
+        weights: NDArray[np.floating] | None = None,
+    ) -> None:
+        """Absorb observations: feature rows ``phi`` (n, M), binary ``labels`` (n,).
+
+        ``weights`` (n,) counts repeated observations: weight k is exactly k copies.
+        """
         if phi.shape[0] == 0:
             return
         y = np.asarray(labels, dtype=np.float64)
-        rhs_data = phi.T @ (y - 0.5)
+        wts = np.ones(len(y)) if weights is None else np.asarray(weights, dtype=np.float64)
+        rhs_data = phi.T @ (wts * (y - 0.5))
         p0 = self.precision
         b0 = p0 @ self.mean
         d0 = self._diag
@@ -141,7 +150,7 @@ class HilbertMap:
             # E-step: ξ² = E[(wᵀφ)²] under the current posterior estimate.
             a = phi @ mean
             s2 = phi_sq @ (1.0 / self._diag)
-            lam = _lam(np.sqrt(s2 + a * a))
+            lam = wts * _lam(np.sqrt(s2 + a * a))
             if self.config.update == "diagonal":
                 diag = d0 + 2.0 * (phi_sq.T @ lam)
                 mean = (d0 * self.mean + rhs_data) / diag
@@ -158,7 +167,7 @@ class HilbertMap:
                 self.precision = prec
         self.mean = np.asarray(mean, dtype=np.float64)
         self.n_updates += 1
-        self.n_points_seen += phi.shape[0]
+        self.n_points_seen += int(wts.sum())
 
     # ------------------------------------------------------------------ predict
     def logit_moments(

@@ -39,7 +39,11 @@ __all__ = ["SensingResult", "World", "build_world"]
 
 @dataclass
 class SensingResult:
-    """What a batch of poses sensed: lattice ids inside any cone, and per-pose detections."""
+    """What a batch of poses sensed, and the per-pose detections.
+
+    ``observed`` lists the lattice ids inside each pose's cone, concatenated over the
+    poses (an id appears once per pose that saw it).
+    """
 
     observed: NDArray[np.int64]
     tumor_hits: list[NDArray[np.int64]]
@@ -137,7 +141,7 @@ class World:
                 undetected = undetected[~inside]
             else:
                 hits.append(np.zeros(0, np.int64))
-        return SensingResult(observed=np.unique(ids), tumor_hits=hits)
+        return SensingResult(observed=ids, tumor_hits=hits)
 
 
 _CACHE: OrderedDict[tuple[str, str], World] = OrderedDict()

@@ -47,7 +47,8 @@ def test_replanning_segments_respect_threshold(scn):
         seg = pos[rec.segment]
         length = np.linalg.norm(np.diff(seg, axis=0), axis=1).sum()
         # A segment stops at the first vertex past the threshold, or at its goal.
-        assert length < 30.0 + 6.0 or rec.segment[-1] == rec.goal_vertex
+        longest = scn.workspace.edge_lengths_mm.max()
+        assert length < 30.0 + longest + 1e-9 or rec.segment[-1] == rec.goal_vertex
 
 
 def test_budget_exhaustion_is_reported_not_hidden(scn):
@@ -55,6 +56,17 @@ def test_budget_exhaustion_is_reported_not_hidden(scn):
     res = run_episode(scn, "astar-distance", config=cfg, seed=2)
     assert not res.reached
     assert res.stop_reason == "length_budget"
+
+
+def test_repeated_observations_weight_the_map(scn):
+    # The paper feeds every sensing step's data to the map: the same point seen twice
+    # counts twice. Without repeats the episode still runs and observes the same points.
+    a = run_episode(scn, "astar-distance", config=tiny_config(), seed=4)
+    b = run_episode(
+        scn, "astar-distance", config=tiny_config(map={"repeat_observations": False}), seed=4
+    )
+    assert a.records[0].new_points > 0 and b.records[0].new_points > 0
+    assert a.records[0].new_points >= b.records[0].new_points
 
 
 def test_cancellation(scn):
