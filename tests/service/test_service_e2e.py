@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import io
+import json
 
 import httpx
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from mcap.reader import make_reader
 from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
 
 from service.mcaplog import TOPICS
 from service.testing import follow, sse, submit, wait_state
@@ -76,6 +78,18 @@ def test_job_end_to_end(make_server) -> None:
             assert cloud.frame_id == "world" and cloud.point_stride == 16
             assert len(cloud.data) % 16 == 0 and len(cloud.data) > 0
             break
+        # Every protobuf message decodes with the schema stored in the file itself.
+        decoding = make_reader(io.BytesIO(log.content), decoder_factories=[DecoderFactory()])
+        frames = set()
+        protobuf_topics = [t for t, s in TOPICS.items() if s.startswith("foxglove.")]
+        for _, channel, _, decoded in decoding.iter_decoded_messages(topics=protobuf_topics):
+            if channel.topic.startswith("/scene/"):
+                frames |= {e.frame_id for e in decoded.entities}
+            else:
+                frames.add(decoded.frame_id)
+        assert frames == {"world"}
+        metrics = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/metrics"])]
+        assert [m["iteration"] for m in metrics] == list(range(1, n + 1))
 
         # Range requests on the finished log.
         part = c.get(f"/jobs/{job_id}/log.mcap", headers={"Range": "bytes=0-99"})
