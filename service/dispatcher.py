@@ -149,6 +149,7 @@ class Dispatcher:
         for job_id in running:
             await asyncio.to_thread(self._requeue_on_shutdown, job_id)
         if isinstance(self._executor, ProcessPoolExecutor):
+            # Do not wait for running jobs (they are re-queued): stop the workers.
             for process in list(getattr(self._executor, "_processes", {}).values()):
                 process.terminate()
         if self._executor is not None:
