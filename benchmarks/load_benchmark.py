@@ -5,7 +5,8 @@ concurrent clients submit ``--jobs`` sensing jobs between them and each follows 
 jobs' Server-Sent Events to the end. A 429 (queue full) is the designed back-pressure:
 the client waits ``Retry-After`` and resubmits; anything else is an error.
 
-Reported: submit latency p50/p99 (accepted submissions, ms), SSE lag p50/p99/max (ms,
+Reported: submit latency p50/p99 (accepted submissions, ms, as the client sees it and as
+the server's ``Server-Timing`` says it spent), SSE lag p50/p99/max (ms,
 receive time minus the event's write time ``t``, only for events written after the
 client connected, so replays do not count), completion counts per final state, 429
 count, other errors, wall time. The last line of output is the JSON summary.
@@ -45,6 +46,7 @@ def pct(values: list[float], q: float) -> float | None:
 class Stats:
     def __init__(self) -> None:
         self.submit_ms: list[float] = []
+        self.server_ms: list[float] = []
         self.lag_ms: list[float] = []
         self.final: Counter[str] = Counter()
         self.throttled = 0
@@ -98,6 +100,9 @@ async def client_task(base: str, scenario: str, n_jobs: int, k: int, stats: Stat
                     break
                 if resp.status_code == 202:
                     stats.submit_ms.append((time.perf_counter() - t0) * 1e3)
+                    timing = resp.headers.get("server-timing", "")
+                    if "dur=" in timing:
+                        stats.server_ms.append(float(timing.split("dur=")[1]))
                     followers.append(asyncio.create_task(follow(client, resp.json()["id"], stats)))
                     break
                 if resp.status_code == 429:
@@ -146,6 +151,8 @@ def main() -> int:
         "accepted": len(stats.submit_ms),
         "submit_ms_p50": pct(stats.submit_ms, 50),
         "submit_ms_p99": pct(stats.submit_ms, 99),
+        "submit_server_ms_p50": pct(stats.server_ms, 50),
+        "submit_server_ms_p99": pct(stats.server_ms, 99),
         "sse_lag_ms_p50": pct(stats.lag_ms, 50),
         "sse_lag_ms_p99": pct(stats.lag_ms, 99),
         "sse_lag_ms_max": max(stats.lag_ms) if stats.lag_ms else None,

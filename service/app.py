@@ -21,6 +21,7 @@ from service.errors import install_error_handlers
 from service.jobstore import JobStore
 from service.routers import health, jobs, scenarios
 from service.settings import Settings
+from service.timing import ServerTiming
 
 __all__ = ["create_app"]
 
@@ -58,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.job_store = store
     app.state.dispatcher = dispatcher
     install_error_handlers(app)
+    app.add_middleware(ServerTiming)
     protected = [Depends(require_token)]
     app.include_router(health.router)
     app.include_router(scenarios.router, dependencies=protected)
