@@ -62,3 +62,20 @@ def test_settings_from_environment(monkeypatch, tmp_path) -> None:
     s = Settings()
     assert s.tokens == ("a", "b")
     assert s.database == tmp_path / "jobs.sqlite3" and s.scenario_store == tmp_path / "scenarios"
+
+
+def test_concurrent_creates_share_commits_and_respect_the_limit(tmp_path) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    store = JobStore(tmp_path / "jobs.sqlite3")
+
+    def create(i: int) -> bool:
+        try:
+            store.create(store.new_id(), "sense", {"i": i}, max_queue=25)
+        except QueueFull:
+            return False
+        return True
+
+    with ThreadPoolExecutor(16) as pool:
+        accepted = list(pool.map(create, range(60)))
+    assert sum(accepted) == 25 == store.count("queued")
