@@ -86,7 +86,8 @@ def follow_until_iteration(c, job_id):
 def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None:
     server: Server = make_server("graceful", ANATOMAP_WORKERS="1")
     with server.client() as c:
-        job_id = submit(c, "tiny-0-0", seed=8, **LONG).json()["id"]
+        longer = {"stop": {**LONG["stop"], "max_iterations": 150}}  # outlasts the 5 s grace
+        job_id = submit(c, "tiny-0-0", seed=8, **longer).json()["id"]
         with c.stream("GET", f"/jobs/{job_id}/events") as stream:  # held open across the stop
             for line in stream.iter_lines():
                 if line.startswith("event: iteration"):
@@ -99,7 +100,7 @@ def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None
         final = wait_state(c, job_id, {"succeeded", "failed"}, timeout_s=90)
         assert final["state"] == "succeeded" and final["attempts"] == 1, final
         states = [e["data"]["state"] for e in follow(c, job_id) if e["event"] == "state"]
-        assert states == ["queued", "running", "queued", "running", "succeeded"]
+        assert states == ["queued", "running", "queued", "running", "succeeded"], states
 
 
 @pytest.mark.slow
