@@ -150,21 +150,24 @@ class StopConfig:
         Length budget; an episode that exhausts it ends with ``reached = False``.
     max_iterations : int
         Planning-iteration budget.
-    map_residual_mm3 : float
-        Rule ``map``: stop once the expected tumor volume still unobserved on the query
-        lattice, ``Σ_{q unobserved} μ(q) · lattice_mm³``, is below this (mm³) ...
-    map_cone_mm3 : float
-        ... or once no single cone would newly observe more than this expected tumor
-        volume, ``max_V Σ_{q ∈ cone(V), unobserved} μ(q) · lattice_mm³`` (mm³).
-        Either condition stops; set one to 0 to use only the other.
+    map_residual : float
+        Rule ``map``: the expected tumor volume still unobserved on the query lattice,
+        ``Σ_{q unobserved} μ(q) · lattice_mm³``, as a fraction of its prior value (every
+        point unobserved at μ = ½), must be below this ...
+    map_cone : float
+        ... and so must the largest expected newly observed volume of a single cone,
+        ``max_V Σ_{q ∈ cone(V), unobserved} μ(q) · lattice_mm³``, as a fraction of the
+        prior value of a mean cone. Both must hold (set one to 1 to use only the other).
+        Defaults (4 %, 5 %) were chosen on synthetic layouts 10–11, outside the
+        benchmark's 0–9: they stop gain-rate runs at ≥ 99 % detection.
     """
 
     rule: Literal["oracle", "map"] = "oracle"
     detection_target: float = 0.95
     max_length_mm: float = 6000.0
     max_iterations: int = 400
-    map_residual_mm3: float = 15000.0
-    map_cone_mm3: float = 1000.0
+    map_residual: float = 0.04
+    map_cone: float = 0.05
 
     def __post_init__(self) -> None:
         if self.rule not in ("oracle", "map"):
@@ -178,12 +181,15 @@ class StopConfig:
             raise ConfigError(
                 f"stop.max_iterations must be an integer >= 1, got {self.max_iterations!r}"
             )
-        _positive("stop.map_residual_mm3", self.map_residual_mm3, allow_zero=True)
-        _positive("stop.map_cone_mm3", self.map_cone_mm3, allow_zero=True)
+        for name in ("map_residual", "map_cone"):
+            value = getattr(self, name)
+            ok = isinstance(value, int | float) and math.isfinite(value) and 0 <= value <= 1
+            if not ok:
+                raise ConfigError(f"stop.{name} must be a fraction in [0, 1], got {value!r}")
 
-    def map_says_done(self, residual_mm3: float, best_cone_mm3: float) -> bool:
-        """The ``map`` rule: little expected tumor volume is left to observe (mm³)."""
-        return residual_mm3 < self.map_residual_mm3 or best_cone_mm3 < self.map_cone_mm3
+    def map_says_done(self, residual: float, best_cone: float) -> bool:
+        """The ``map`` rule on the two measures, each as a fraction of its prior value."""
+        return residual < self.map_residual and best_cone < self.map_cone
 
 
 @dataclass(frozen=True)

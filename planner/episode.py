@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from planner.acquisition import expected_improvement, vertex_values
 from planner.config import EpisodeConfig
 from planner.errors import ConfigError
-from planner.informed import map_stop_measures
+from planner.informed import map_stop_measures, prior_stop_measures
 from planner.methods import PlanContext, make_planner
 from planner.metrics import auprc
 from planner.scenario import Scenario
@@ -283,6 +283,8 @@ def run_episode(
     ep.sense(world.positions_mm[start][None], world.normals[start][None], np.array([0.0]))
     timings["sensing_ms"] += (time.perf_counter() - t0) * 1e3
     records: list[IterationRecord] = []
+    # Prior values of the map-stop measures (every lattice point unobserved at μ = ½).
+    ref = prior_stop_measures(world.incidence, config.map.lattice_mm**3)
     reason = "target" if ep.crossed_at is not None else ""
     iteration = 0
     while not reason:
@@ -296,7 +298,7 @@ def run_episode(
         residual, best_cone = map_stop_measures(
             world.incidence, ep.occ, ep.observed, config.map.lattice_mm**3
         )
-        if stop.rule == "map" and stop.map_says_done(residual, best_cone):
+        if stop.rule == "map" and stop.map_says_done(residual / ref[0], best_cone / ref[1]):
             reason = "map"
             break
         t0 = time.perf_counter()

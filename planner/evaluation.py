@@ -168,9 +168,18 @@ def trial_record(result: EpisodeResult, start_index: int) -> dict[str, Any]:
                 "ei_ms": r.ei_ms,
                 "vertex_values_ms": r.vertex_values_ms,
                 "search_ms": r.search_ms,
+                "residual_mm3": r.residual_mm3,
+                "best_cone_mm3": r.best_cone_mm3,
             }
             for r in result.records
         ],
+        # Stop-rule figures: under "map" arc_length_mm is the length at the detection
+        # target's crossing and total_length_mm the length at the map's stop.
+        "stop_rule": result.stop_rule,
+        "crossed_target": result.crossed_target,
+        "length_beyond_target_mm": (
+            result.total_length_mm - result.arc_length_mm if result.crossed_target else math.nan
+        ),
     }
 
 

@@ -37,6 +37,7 @@ __all__ = [
     "expected_new_volume",
     "map_stop_measures",
     "path_new_volume",
+    "prior_stop_measures",
     "unobserved_weights",
 ]
 
@@ -63,7 +64,7 @@ def unobserved_weights(
     mu = np.asarray(occupancy, dtype=np.float64)
     if base_rate != 0.5:
         mu = calibrate(mu, base_rate)
-    w = mu * float(point_volume_mm3)
+    w = mu * np.asarray(point_volume_mm3, dtype=np.float64)
     return np.where(np.asarray(observed, dtype=bool), 0.0, w)
 
 
@@ -137,6 +138,16 @@ def map_stop_measures(
     return float(w.sum()), float(gain.max()) if len(gain) else 0.0
 
 
+def prior_stop_measures(
+    incidence: sparse.csr_matrix, point_volume_mm3: float
+) -> tuple[float, float]:
+    """:func:`map_stop_measures` before any sensing (μ = ½ everywhere): the whole
+    lattice's and a mean cone's prior expected tumor volume (mm³), both > 0."""
+    n, q = incidence.shape
+    cone = incidence.nnz / max(1, n)
+    return max(0.5 * q * point_volume_mm3, 1e-12), max(0.5 * cone * point_volume_mm3, 1e-12)
+
+
 class GainRate(Planner):
     """Goal by expected new tumor volume per unit distance, one-step path lookahead.
 
@@ -146,7 +157,13 @@ class GainRate(Planner):
       with a little gain does not beat a rich one a few millimetres further;
     - ``candidates`` = 24: vertices re-scored by their whole path's gain;
     - ``replan_mm`` = 30: the map is updated and the goal re-chosen every 30 mm (the
-      cheap goal rule allows replanning twice as often as the paper's 6 cm).
+      cheap goal rule allows replanning twice as often as the paper's 6 cm);
+    - ``base_rate`` = 0.01: prior tumor fraction of unexplored tissue (:func:`calibrate`);
+      with ½ (the map's own prior) unexplored volume outweighs the neighbourhood of a
+      found tumor and the planner degenerates into slow coverage;
+    - ``path_cost`` = "shortest" | "ei" (the paper's ``dist + λ U_EI``) and ``weight``
+      = "mass" | "ei" (summed EI of the unsensed points instead of the calibrated
+      occupancy): variants measured during development, both worse.
     """
 
     name = "gain-rate"
