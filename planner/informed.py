@@ -11,7 +11,11 @@ the three, using only the map, the observed mask and the geometry (no ground tru
   mean and ``v_q = lattice_mm³`` the volume a lattice point stands for (mm³). Sensed
   points contribute nothing (the sensor is noiseless); unsensed points count with the
   map's belief, so tissue next to a found tumor (μ → 1) is worth more than unexplored
-  tissue (μ = ½ under the prior) and tissue next to sensed healthy tissue less.
+  tissue and tissue next to sensed healthy tissue less. The map's prior (μ = ½ where
+  nothing is known) says half of all unexplored tissue is tumor, which makes unexplored
+  volume outweigh a found tumor's unsensed rim; the planner therefore swaps the map's
+  prior odds for a base rate ``ρ`` (:func:`calibrate`, ``ρ`` = 1 %). The stop rule
+  uses the uncalibrated measure (conservative).
 - **Goal by information per unit distance** over a short lookahead: the ``candidates``
   vertices with the best ``G(V) / (d(V) + c)`` (``d`` = surface distance, ``c`` =
   ``offset_mm``) are re-scored by the exact expected new volume of the *whole* shortest
