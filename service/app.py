@@ -61,9 +61,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.add_middleware(ServerTiming)
     protected = [Depends(require_token)]
+    unauthorized: dict[int | str, dict[str, Any]] = {
+        401: {"description": "missing or wrong bearer token (when tokens are configured)"}
+    }
     app.include_router(health.router)
-    app.include_router(scenarios.router, dependencies=protected)
-    app.include_router(jobs.router, dependencies=protected)
+    app.include_router(scenarios.router, dependencies=protected, responses=unauthorized)
+    app.include_router(jobs.router, dependencies=protected, responses=unauthorized)
 
     @app.get("/openapi.json", include_in_schema=False, dependencies=protected)
     def openapi() -> dict[str, Any]:

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.config import METHODS, EpisodeConfig
-from planner.errors import ConfigError
+from planner.errors import ConfigError, ScenarioError, ScenarioNotFound
 from planner.scenario import read_manifest, scenario_dir
 from service.dispatcher import Dispatcher
 from service.errors import JobConflict, JobNotFound
@@ -19,10 +19,22 @@ from service.jobstore import Job, JobStore
 from service.models import JobCreate, JobPublic, Progress
 from service.settings import Settings
 
-__all__ = ["cancel", "enqueue", "get_job", "public_job", "sense_params"]
+__all__ = ["cancel", "enqueue", "get_job", "manifest_of", "public_job", "sense_params"]
 
 _MIN_LATTICE_MM = 0.5
 _INTERNAL_PARAMS = frozenset({"upload_dir", "volume_name", "segmentation_name"})
+
+
+def manifest_of(settings: Settings, scenario_id: str) -> dict[str, Any]:
+    """The stored scenario's manifest; errors name the id, never a server path."""
+    store = settings.scenario_store
+    try:
+        return read_manifest(scenario_dir(store, scenario_id))
+    except ScenarioNotFound:
+        raise ScenarioNotFound(f"no scenario {scenario_id!r} in the store") from None
+    except ScenarioError as exc:
+        message = str(exc).replace(str(store / scenario_id), f"scenario {scenario_id!r}")
+        raise ScenarioError(message.replace(str(store), "<store>")) from None
 
 
 def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
@@ -30,7 +42,7 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
 
     Raises ``ScenarioNotFound`` (404) or ``ConfigError`` (422) naming the bad field.
     """
-    manifest = read_manifest(scenario_dir(settings.scenario_store, body.scenario_id))
+    manifest = manifest_of(settings, body.scenario_id)
     if body.method not in METHODS:
         raise ConfigError(f"method must be one of {list(METHODS)}, got {body.method!r}")
     try:

@@ -45,6 +45,7 @@ _JOB_LINKS = {
     response_model=JobPublic,
     responses={
         202: {"description": "accepted: the job is on disk", "links": _JOB_LINKS},
+        400: {"description": "the body is not JSON"},
         404: {"description": "unknown scenario"},
         429: {"description": "queue full"},
     },

@@ -10,10 +10,10 @@ from fastapi import APIRouter, Path, Request
 from fastapi.responses import FileResponse
 
 from planner.errors import AnatomapError, ScenarioNotFound
-from planner.scenario import list_scenarios, read_manifest, scenario_dir, validate_scenario_id
+from planner.scenario import list_scenarios, scenario_dir, validate_scenario_id
 from service.deps import DispatcherDep, JobStoreDep, SettingsDep
 from service.errors import UploadError
-from service.jobs_service import enqueue, public_job
+from service.jobs_service import enqueue, manifest_of, public_job
 from service.jobstore import JobStore
 from service.models import SCENARIO_ID_PATTERN, JobPublic, ScenarioList, ScenarioPublic
 from service.uploads import UploadedPair, receive_pair
@@ -69,19 +69,22 @@ def get_scenarios(settings: SettingsDep) -> ScenarioList:
     return ScenarioList(scenarios=[_public(m) for m in list_scenarios(settings.scenario_store)])
 
 
-@router.get("/{scenario_id}", response_model=ScenarioPublic)
+_404: dict[int | str, dict[str, Any]] = {404: {"description": "no such scenario"}}
+
+
+@router.get("/{scenario_id}", response_model=ScenarioPublic, responses=_404)
 def get_scenario(scenario_id: ScenarioId, settings: SettingsDep) -> ScenarioPublic:
-    return _public(read_manifest(scenario_dir(settings.scenario_store, scenario_id)))
+    return _public(manifest_of(settings, scenario_id))
 
 
 @router.get(
     "/{scenario_id}/surface.ply",
     response_class=FileResponse,
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={200: {"content": {"application/octet-stream": {}}}, **_404},
 )
 def get_surface(scenario_id: ScenarioId, settings: SettingsDep) -> FileResponse:
+    manifest_of(settings, scenario_id)
     directory = scenario_dir(settings.scenario_store, scenario_id)
-    read_manifest(directory)
     path = directory / "surface.ply"
     if not path.is_file():
         raise ScenarioNotFound(f"scenario {scenario_id!r} has no surface mesh")
@@ -103,6 +106,7 @@ def get_surface(scenario_id: ScenarioId, settings: SettingsDep) -> FileResponse:
             }
         },
         413: {"description": "upload too large"},
+        422: {"description": "not a multipart NIfTI pair, or the pipeline rejects a header"},
         429: {"description": "queue full"},
     },
 )
