@@ -55,7 +55,10 @@ def test_job_validation(server, body, status) -> None:
 
 def test_ids_and_limits(server) -> None:
     with server.client() as c:
-        assert c.get("/scenarios/no-such").status_code == 404
+        missing = c.get("/scenarios/no-such")
+        assert missing.status_code == 404 and str(server.data_dir) not in missing.text
+        job = c.post("/jobs", json={"scenario_id": "no-such"})
+        assert job.status_code == 404 and str(server.data_dir) not in job.text
         for bad in ("..", ".hidden", "..%2F..%2Fetc", "a%00b"):
             assert c.get(f"/scenarios/{bad}").status_code in (404, 422), bad
             assert c.get(f"/scenarios/{bad}/surface.ply").status_code in (404, 422), bad
