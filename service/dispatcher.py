@@ -19,12 +19,14 @@ import asyncio
 import contextlib
 import logging
 import multiprocessing
+import re
+import shutil
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from service.eventlog import append_event, is_terminal, read_events, repair
-from service.jobfiles import JobFiles
+from service.jobfiles import JOB_ID_PATTERN, JobFiles
 from service.jobstore import Job, JobStore
 from service.settings import Settings
 from service.worker import init_worker, run_job, warm
@@ -36,7 +38,8 @@ log = logging.getLogger("anatomap.service")
 
 def recover(settings: Settings, store: JobStore) -> dict[str, int]:
     """Reconcile jobs left ``running`` by a crash; returns counts per decision."""
-    counts = {"requeued": 0, "failed": 0, "finished": 0}
+    counts = {"requeued": 0, "failed": 0, "finished": 0, "orphans_removed": 0}
+    counts["orphans_removed"] = _remove_orphans(settings, store)
     for job in store.list(state="queued", limit=1_000_000):
         repair(JobFiles.of(settings.jobs_dir, job.id).events)
     for job in store.list(state="running", limit=1_000_000):
@@ -71,6 +74,22 @@ def recover(settings: Settings, store: JobStore) -> dict[str, int]:
             _record(settings, store, job, "failed", reason)
             counts["failed"] += 1
     return counts
+
+
+def _remove_orphans(settings: Settings, store: JobStore) -> int:
+    """At start-up (no request in flight): drop job folders a crash left without a
+    database row (the 202 was never sent) and uploads no live ingestion job needs."""
+    removed = 0
+    for folder, needs_live in ((settings.jobs_dir, False), (settings.uploads_dir, True)):
+        if not folder.is_dir():
+            continue
+        for entry in folder.iterdir():
+            job = store.get(entry.name) if re.fullmatch(JOB_ID_PATTERN, entry.name) else None
+            live = job is not None and job.state in ("queued", "running")
+            if job is None or (needs_live and not live):
+                shutil.rmtree(entry, ignore_errors=True)
+                removed += 1
+    return removed
 
 
 def _record(

@@ -79,3 +79,27 @@ def test_concurrent_creates_share_commits_and_respect_the_limit(tmp_path) -> Non
     with ThreadPoolExecutor(16) as pool:
         accepted = list(pool.map(create, range(60)))
     assert sum(accepted) == 25 == store.count("queued")
+
+
+def test_recovery_removes_orphans_and_requeues(tmp_path) -> None:
+    from service.dispatcher import recover
+    from service.jobfiles import JobFiles
+
+    settings = Settings(data_dir=tmp_path, max_attempts=2)
+    settings.ensure_dirs()
+    store = JobStore(settings.database)
+    running, done = store.new_id(), store.new_id()
+    for job_id in (running, done):
+        store.create(job_id, "sense", {}, max_queue=10)
+        JobFiles.of(settings.jobs_dir, job_id).dir.mkdir()
+    store.claim_next()
+    store.claim_next()
+    store.finish(done, "succeeded")
+    orphan = settings.jobs_dir / store.new_id()
+    orphan.mkdir()
+    (settings.uploads_dir / done).mkdir()  # upload of a finished job
+    (settings.uploads_dir / "junk").mkdir()
+    counts = recover(settings, store)
+    assert counts["requeued"] == 1 and store.get(running).state == "queued"
+    assert not orphan.exists() and not any(settings.uploads_dir.iterdir())
+    assert (settings.jobs_dir / running).is_dir()
