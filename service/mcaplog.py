@@ -19,7 +19,7 @@ topic               schema                       content
 ==================  ===========================  ==========================================
 
 After every iteration the writer closes its chunk, flushes, fsyncs and records the byte
-length of the file in ``log.mcap.size``: a reader of a running job's log takes exactly that
+length of the file in a ``<log>.size`` sidecar: a reader of a running job's log takes exactly that
 many bytes, which always end on a record boundary. :meth:`McapLog.close` writes the
 summary section (chunk and message indexes), so a finished log is a whole indexed file.
 """
