@@ -171,8 +171,9 @@ class Dispatcher:
             # Do not wait for running jobs (they are re-queued): stop the workers.
             for process in list(getattr(self._executor, "_processes", {}).values()):
                 process.terminate()
-        if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
+        elif self._executor is not None:  # Dask's ClientExecutor: no cancel_futures
+            self._executor.shutdown(wait=False)
         if self._client is not None:
             await asyncio.to_thread(self._client.close)
 

@@ -22,3 +22,4 @@ def test_jobs_run_on_a_dask_cluster(make_server) -> None:
             assert events[-1]["data"]["state"] == "succeeded", events[-1]
             assert any(e["event"] == "iteration" for e in events)
             assert c.get(f"/jobs/{job_id}/log.mcap").status_code == 200
+        server.stop()  # while the cluster is still up, so its client closes cleanly
