@@ -9,8 +9,9 @@ footprint: at depth ``d`` below the apex a cone covers a disc of radius
 deeper than ``d`` (``overlap`` < 1 adds margin for surface curvature). Defaults:
 ``d = 0.6 · depth_mm`` (30 mm for the 50 mm probe: tumors lie 3–47 mm deep) and
 ``overlap = 0.9`` → 31 mm. A second pass sweeps the lines midway between the first
-pass's (spacing halved: everything deeper than ``d / 2`` seen); after it the planner
-stops (``stuck``).
+pass's (spacing halved: everything deeper than ``d / 2`` seen); further passes sweep
+the midlines of the gaps left (edge rows included) until every grid row has been swept,
+and only then does the planner stop (``stuck``).
 
 The sweep starts at the line end nearest the start vertex (by surface distance) and
 connects consecutive waypoints by shortest surface paths over the graph, so it works
@@ -53,7 +54,7 @@ def _grid_pitch_mm(
 
 
 def sweep_lines(grid_ij: NDArray[np.int64], step_cells: int) -> tuple[int, list[list[int]]]:
-    """Grid rows of the two passes.
+    """Grid rows of the passes.
 
     Parameters
     ----------
@@ -63,7 +64,8 @@ def sweep_lines(grid_ij: NDArray[np.int64], step_cells: int) -> tuple[int, list[
     Returns
     -------
     axis : int — the grid axis held constant along a line (0: rows i, 1: columns j).
-    passes : two lists of line coordinates (first pass, then the midlines).
+    passes : lists of line coordinates: the first pass, its midlines, then
+        refinement passes until every row of the grid is a line.
     """
     ext = grid_ij.max(axis=0) - grid_ij.min(axis=0)
     axis = 0 if ext[1] >= ext[0] else 1
@@ -73,7 +75,20 @@ def sweep_lines(grid_ij: NDArray[np.int64], step_cells: int) -> tuple[int, list[
     first = sorted({round(lo + (k + 0.5) * width - 0.5) for k in range(n)})
     mids = [round((a + b) / 2) for a, b in itertools.pairwise(first)]
     second = [m for m in mids if m not in first]
-    return axis, [first, second]
+    passes = [first, second]
+    # Refinement passes (only reached when the first two did not find enough): the
+    # midlines of every gap left, the workspace's edge rows included, until every
+    # row has been swept.
+    done = set(first) | set(second)
+    while True:
+        edges = sorted(done | {lo, hi})
+        new = sorted({(a + b) // 2 for a, b in itertools.pairwise(edges) if b - a >= 2} - done)
+        new += [e for e in (lo, hi) if e not in done and e not in new]
+        if not new:
+            break
+        passes.append(sorted(new))
+        done |= set(new)
+    return axis, passes
 
 
 def sweep_route(world: World, start: int, *, spacing_mm: float) -> list[int]:
