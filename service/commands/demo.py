@@ -50,8 +50,8 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--max-iterations",
         type=int,
-        default=60,
-        help="per-episode iteration cap (default 60; episodes that reach the target on "
+        default=100,
+        help="per-episode iteration cap (default 100; episodes that reach the target on "
         "these phantoms need far fewer, and a stuck one would otherwise run to 400)",
     )
     add_config_args(parser)
