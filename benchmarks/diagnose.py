@@ -157,7 +157,9 @@ def main() -> None:
     doc = json.loads(Path(args.results).read_text())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = EpisodeConfig.from_dict(doc["config"]["episode"])
+    # Only the sensing geometry matters here (older results may carry other stop keys).
+    ep = doc["config"]["episode"]
+    cfg = EpisodeConfig.from_dict({"sensor": ep["sensor"], "map": ep["map"]})
     methods: list[str] = doc["config"]["methods"]
     scenarios = _scenarios(doc)
     per: dict[str, list[dict[str, float]]] = defaultdict(list)
