@@ -18,6 +18,7 @@ __all__ = ["main"]
 
 COMMAND_MODULES = [
     "service.commands.evaluate",
+    "service.commands.tune",
     "service.commands.serve",
     "service.commands.ingest",
     "service.commands.scenarios",
