@@ -145,6 +145,19 @@ class _Episode:
         self.ei = np.zeros(len(world.query_points_mm))
         self.occ = np.full(len(world.query_points_mm), 0.5)
 
+    def context(self) -> PlanContext:
+        """What a planner sees now: the map's values and the probe's record, no truth
+        (``detected`` is for the oracle only)."""
+        return PlanContext(
+            world=self.world,
+            config=self.config,
+            g=self.g,
+            detected=self.detected,
+            occupancy=self.occ,
+            observed=self.observed,
+            ei=self.ei,
+        )
+
     @property
     def detection(self) -> float:
         n = self.world.n_reachable
@@ -302,15 +315,7 @@ def run_episode(
             reason = "map"
             break
         t0 = time.perf_counter()
-        ctx = PlanContext(
-            world=world,
-            config=config,
-            g=ep.g,
-            detected=ep.detected,
-            occupancy=ep.occ,
-            observed=ep.observed,
-            ei=ep.ei,
-        )
+        ctx = ep.context()
         path, goal = planner.next_path(ctx, ep.current)
         t_search = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
@@ -419,7 +424,7 @@ def planning_snapshot(
     for _ in range(warmup_iterations):
         ep.update_map()
         ep.evaluate_ei()
-        ctx = PlanContext(world=world, config=config, g=ep.g, detected=ep.detected)
+        ctx = ep.context()
         path, _ = ours.next_path(ctx, ep.current)
         if len(path) < 2:
             break
@@ -428,15 +433,7 @@ def planning_snapshot(
             break
     ep.update_map()
     ep.evaluate_ei()
-    ctx = PlanContext(
-        world=world,
-        config=config,
-        g=ep.g,
-        detected=ep.detected,
-        occupancy=ep.occ,
-        observed=ep.observed,
-        ei=ep.ei,
-    )
+    ctx = ep.context()
     paths: dict[str, list[int]] = {}
     goals: dict[str, int] = {}
     for m in methods:
