@@ -109,6 +109,13 @@ def write_figures(
     return paths
 
 
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def _arc_length_bars(out: Path, doc: dict[str, Any]) -> Path:
     plt = _plt()
     summary = doc["summary"]
@@ -120,11 +127,7 @@ def _arc_length_bars(out: Path, doc: dict[str, Any]) -> Path:
     ax.set_ylabel("arc length to target detection (cm)")
     ax.set_title("Efficiency: total arc length (mean ± std)")
     ax.tick_params(axis="x", rotation=20)
-    fig.tight_layout()
-    path = out / "arc_length.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / "arc_length.png")
 
 
 def _detection_curves(out: Path, doc: dict[str, Any]) -> Path:
@@ -149,11 +152,7 @@ def _detection_curves(out: Path, doc: dict[str, Any]) -> Path:
     ax.set_ylabel("detected tumor points (fraction)")
     ax.set_title("Detection against path length (mean over trials)")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = out / "detection.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / "detection.png")
 
 
 def _planning_iteration(
@@ -183,11 +182,7 @@ def _planning_iteration(
     ax.set_title(f"One planning iteration on {scenario.id}")
     ax.legend(fontsize=7, loc="upper right")
     ax.set_aspect("equal")
-    fig.tight_layout()
-    path = out / "planning_iteration.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / "planning_iteration.png")
 
 
 def _max_projection(
@@ -241,8 +236,4 @@ def _occupancy(out: Path, scenario: Any, config: EpisodeConfig, start: int, seed
     axes[2].set_title(f"PR curve, AUPRC {res.auprc:.3f}")
     axes[2].legend(fontsize=8)
     fig.suptitle(f"Final map of one 'ours' trial on {scenario.id} (start {start})")
-    fig.tight_layout()
-    path = out / "occupancy.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / "occupancy.png")
