@@ -190,7 +190,24 @@ def run_chunk(
     config: dict[str, Any],
     seed: int,
 ) -> list[dict[str, Any]]:
-    """Run every method on trials ``start_indices`` of ``source`` (the unit of work)."""
+    """Run every method on trials ``start_indices`` of ``source`` (the unit of work).
+
+    BLAS runs single-threaded here, in-process or in a worker, so a trial's result does
+    not depend on ``--workers`` (threaded reductions round differently).
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return _run_chunk(source, start_indices, methods, config, seed)
+
+
+def _run_chunk(
+    source: ScenarioSource,
+    start_indices: Sequence[int],
+    methods: Sequence[str],
+    config: dict[str, Any],
+    seed: int,
+) -> list[dict[str, Any]]:
     scenario = _scenario(source)
     cfg = EpisodeConfig.from_dict(config)
     world = build_world(scenario, cfg)

@@ -129,3 +129,24 @@ def test_evaluate_command_with_gate(store, tmp_path, capsys):
     assert main(args(tmp_path / "c", "--baseline", str(base))) == 1
     assert "regression gate FAILED" in capsys.readouterr().err
     assert main(["evaluate", "--store", str(tmp_path / "missing"), "--out", str(tmp_path)]) == 2
+
+
+def test_results_do_not_depend_on_worker_count(store):
+    from planner.evaluation import make_executor
+
+    kw = {"config": tiny_config(), "progress": False, "figures": False}
+    src = _sources(store)[:1]
+    a = run_evaluation(src, ["ours"], 2, None, **kw)
+    ex = make_executor(2)
+    try:
+        b = run_evaluation(src, ["ours"], 2, None, executor=ex, **kw)
+    finally:
+        ex.shutdown()
+
+    def strip(doc):
+        return [
+            {k: v for k, v in t.items() if k not in ("timings", "per_iteration")}
+            for t in doc["trials"]
+        ]
+
+    assert strip(a) == strip(b)
