@@ -158,7 +158,7 @@ def _detection_curves(out: Path, doc: dict[str, Any]) -> Path:
 def _planning_iteration(
     out: Path, scenario: Any, methods: list[str], config: EpisodeConfig, start: int
 ) -> Path:
-    from planner.episode import planning_snapshot
+    from planner.snapshot import planning_snapshot
 
     plt = _plt()
     snap = planning_snapshot(scenario, methods, config=config, start_vertex=start)
