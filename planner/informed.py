@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from planner.methods import PlanContext, Planner, _ei_cost
+from planner.methods import PlanContext, Planner, _ei_cost, gain_per_distance, unwind
 
 __all__ = [
     "GainRate",
@@ -189,15 +189,7 @@ class GainRate(Planner):
         else:
             weights = unobserved_weights(ctx.occupancy, ctx.observed, vq, base_rate=self.base_rate)
         gain = np.asarray(world.incidence @ weights).ravel()
-        dist, pred = csgraph.dijkstra(
-            world.graph.matrix(world.edge_lengths_mm),
-            directed=True,
-            indices=current,
-            return_predecessors=True,
-        )
-        score = gain / (dist + self.offset_mm)
-        score[~np.isfinite(dist) | (gain <= 0)] = -1.0
-        score[current] = -1.0
+        score, pred = gain_per_distance(world, gain, current, self.offset_mm)
         order = np.argsort(-score, kind="stable")[: self.candidates]
         order = order[score[order] > 0]
         if len(order) == 0:
@@ -212,17 +204,9 @@ class GainRate(Planner):
         best, best_rate, best_path = -1, -1.0, [current]
         pos = world.positions_mm
         for v in order.tolist():
-            path = _unwind(pred, current, v)
+            path = unwind(pred, current, v)
             length = float(np.linalg.norm(np.diff(pos[path], axis=0), axis=1).sum())
             rate = path_new_volume(world.incidence, path[1:], weights) / (length + self.offset_mm)
             if rate > best_rate + 1e-12:
                 best, best_rate, best_path = v, rate, path
         return best_path, best
-
-
-def _unwind(pred: NDArray[np.int32], source: int, target: int) -> list[int]:
-    path = [int(target)]
-    while path[-1] != source:
-        path.append(int(pred[path[-1]]))
-    path.reverse()
-    return path

@@ -28,7 +28,15 @@ from planner.errors import ConfigError
 from planner.search import astar, dijkstra, straight_line
 from planner.world import World
 
-__all__ = ["PlanContext", "Planner", "choose_goal", "edge_ei_integral", "make_planner"]
+__all__ = [
+    "PlanContext",
+    "Planner",
+    "choose_goal",
+    "edge_ei_integral",
+    "gain_per_distance",
+    "make_planner",
+    "unwind",
+]
 
 
 @dataclass
@@ -162,22 +170,39 @@ class Oracle(Planner):
         if not undetected.any():
             return [current], current
         gain = np.asarray(world.tumor_incidence[:, undetected].sum(axis=1)).ravel()
-        dist, pred = csgraph.dijkstra(
-            world.graph.matrix(world.edge_lengths_mm),
-            directed=True,
-            indices=current,
-            return_predecessors=True,
-        )
-        score = gain / (dist + self.offset_mm)
-        score[~np.isfinite(dist) | (gain == 0)] = -1.0
+        score, pred = gain_per_distance(world, gain, current, self.offset_mm)
         goal = int(np.argmax(score))
-        if score[goal] <= 0 or goal == current:
+        if score[goal] <= 0:
             return [current], current
-        path = [goal]
-        while path[-1] != current:
-            path.append(int(pred[path[-1]]))
-        path.reverse()
-        return path, goal
+        return unwind(pred, current, goal), goal
+
+
+def gain_per_distance(
+    world: World, gain: NDArray[np.floating], current: int, offset_mm: float
+) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """``gain / (shortest surface distance + offset_mm)`` per vertex, and predecessors.
+
+    Vertices that are unreachable, have no gain, or are the current one score -1.
+    """
+    dist, pred = csgraph.dijkstra(
+        world.graph.matrix(world.edge_lengths_mm),
+        directed=True,
+        indices=current,
+        return_predecessors=True,
+    )
+    score = np.asarray(gain, dtype=np.float64) / (dist + offset_mm)
+    score[~np.isfinite(dist) | (np.asarray(gain) <= 0)] = -1.0
+    score[current] = -1.0
+    return score, pred
+
+
+def unwind(pred: NDArray[np.int32], source: int, target: int) -> list[int]:
+    """The path ``source → target`` from a shortest-path predecessor array."""
+    path = [int(target)]
+    while path[-1] != source:
+        path.append(int(pred[path[-1]]))
+    path.reverse()
+    return path
 
 
 _PLANNERS: dict[str, type[Planner]] = {
