@@ -217,17 +217,19 @@ def build_scenario(
     tumor_meta: list[dict[str, Any]] = []
     skipped = list(comps.skipped)
     keep_mask = np.zeros(ids.shape, dtype=bool)
+
+    def unreachable(comp: int, centroid: list[float]) -> dict[str, Any]:
+        return {
+            "component": comp,
+            "volume_mm3": comps.volume_mm3[comp],
+            "centroid_mm": centroid,
+            "reason": "outside the sensor's reach",
+        }
+
     for comp in comps.kept:
         centroid = np.round(comps.centroid_mm(comp, affine), 3).tolist()
         if not (ids == comp).any():
-            skipped.append(
-                {
-                    "component": comp,
-                    "volume_mm3": comps.volume_mm3[comp],
-                    "centroid_mm": centroid,
-                    "reason": "outside the sensor's reach",
-                }
-            )
+            skipped.append(unreachable(comp, centroid))
             continue
 
         def accept(p: np.ndarray, comp: int = comp) -> np.ndarray:
@@ -246,14 +248,7 @@ def build_scenario(
             pts = sample_points(np.argwhere(ids == comp), t_aff, params.points_per_tumor, seed=rng)
         reach = float(in_reach(pts, ws.positions_mm, ws.normals, cone).mean())
         if reach == 0.0:
-            skipped.append(
-                {
-                    "component": comp,
-                    "volume_mm3": comps.volume_mm3[comp],
-                    "centroid_mm": centroid,
-                    "reason": "outside the sensor's reach",
-                }
-            )
+            skipped.append(unreachable(comp, centroid))
             continue
         keep_mask |= ids == comp
         tumors.append(Tumor(pts, comps.volume_mm3[comp], label=len(tumors) + 1))

@@ -198,27 +198,17 @@ def run_chunk(
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):
-        return _run_chunk(source, start_indices, methods, config, seed)
-
-
-def _run_chunk(
-    source: ScenarioSource,
-    start_indices: Sequence[int],
-    methods: Sequence[str],
-    config: dict[str, Any],
-    seed: int,
-) -> list[dict[str, Any]]:
-    scenario = _scenario(source)
-    cfg = EpisodeConfig.from_dict(config)
-    world = build_world(scenario, cfg)
-    out = []
-    for j in start_indices:
-        s = trial_seed(seed, scenario.id, j)
-        start = start_vertex_for(scenario, s)
-        for m in methods:
-            res = run_episode(scenario, m, config=cfg, start_vertex=start, seed=s, world=world)
-            out.append(trial_record(res, j))
-    return out
+        scenario = _scenario(source)
+        cfg = EpisodeConfig.from_dict(config)
+        world = build_world(scenario, cfg)
+        out = []
+        for j in start_indices:
+            s = trial_seed(seed, scenario.id, j)
+            start = start_vertex_for(scenario, s)
+            for m in methods:
+                res = run_episode(scenario, m, config=cfg, start_vertex=start, seed=s, world=world)
+                out.append(trial_record(res, j))
+        return out
 
 
 def run_evaluation(

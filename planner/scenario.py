@@ -22,7 +22,6 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,19 +108,6 @@ class Workspace:
     @property
     def n_vertices(self) -> int:
         return len(self.positions_mm)
-
-    def neighbors(self) -> list[NDArray[np.int64]]:
-        """Adjacency lists, one int64 array of neighbour ids per vertex."""
-        return [a for a in _adjacency(self.n_vertices, self.edges)]
-
-
-def _adjacency(n: int, edges: IntArray) -> Iterator[NDArray[np.int64]]:
-    both = np.concatenate([edges, edges[:, ::-1]]) if len(edges) else np.zeros((0, 2), np.int64)
-    order = np.argsort(both[:, 0], kind="stable")
-    both = both[order]
-    starts = np.searchsorted(both[:, 0], np.arange(n + 1))
-    for i in range(n):
-        yield both[starts[i] : starts[i + 1], 1].astype(np.int64)
 
 
 def grid_edges(grid_ij: IntArray, positions_mm: FloatArray) -> tuple[IntArray, FloatArray]:
