@@ -125,12 +125,30 @@ def _mean(xs: list[float]) -> float:
     return float(a.mean()) if a.size else math.nan
 
 
-def stop_table(trials: list[dict[str, Any]], methods: list[str]) -> list[str]:
-    """Markdown table of the map stop rule (only for a ``--stop map`` run)."""
+def hideable_at_crossing(trial: dict[str, Any], lattice_mm3: float) -> float:
+    """Share of the query lattice that could still hide a whole untouched tumor just
+    before the 95 % crossing (the ``hideable_mm3`` of the iteration that crossed it,
+    measured at that iteration's start; NaN for runs that did not record it)."""
+    recs = trial.get("per_iteration") or []
+    if not trial["reached"] or not recs or "hideable_mm3" not in recs[0]:
+        return math.nan
+    rec = next((r for r in recs if r["arc_length_mm"] >= trial["arc_length_mm"] - 1e-6), recs[-1])
+    return float(rec["hideable_mm3"]) / lattice_mm3
+
+
+def stop_table(
+    trials: list[dict[str, Any]], methods: list[str], lattice_mm3: dict[str, float] | None = None
+) -> list[str]:
+    """Markdown table of the map stop rule (only for a ``--stop map`` run).
+
+    ``lattice_mm3``: each scenario's query-lattice volume, for the hideable column.
+    """
+    lattice_mm3 = lattice_mm3 or {}
     lines = [
         "| method | ≥95% at stop | detection at stop | AUPRC at stop | length to 95% (cm) "
-        "| length at stop (cm) | beyond 95% (mean, %) | trials ≤ 20% beyond |",
-        "|---|---|---|---|---|---|---|---|",
+        "| length at stop (cm) | beyond 95% (mean, %) | trials ≤ 20% beyond "
+        "| hideable at 95% |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for m in methods:
         ts = [t for t in trials if t["method"] == m]
@@ -138,13 +156,16 @@ def stop_table(trials: list[dict[str, Any]], methods: list[str]) -> list[str]:
         crossed = [t for t in ts if t["reached"]]
         rel = [(t["total_length_mm"] - t["arc_length_mm"]) / t["arc_length_mm"] for t in crossed]
         beyond_cm = _mean([(t["total_length_mm"] - t["arc_length_mm"]) / 10 for t in crossed])
+        vol = lattice_mm3.get
+        hide = _mean([hideable_at_crossing(t, vol(t["scenario"], math.nan)) for t in ts])
         lines.append(
             f"| {m} | {len(ok)}/{len(ts)} | {_mean([t['detection_fraction'] for t in ts]):.3f} | "
             f"{_mean([t['auprc'] for t in ts]):.3f} | "
             f"{_mean([t['arc_length_mm'] / 10 for t in crossed]):.1f} | "
             f"{_mean([t['total_length_mm'] / 10 for t in ts]):.1f} | "
             f"{beyond_cm:.1f} cm, {100 * _mean(rel):.0f}% | "
-            f"{sum(r <= 0.2 for r in rel)}/{len(ts)} |"
+            f"{sum(r <= 0.2 for r in rel)}/{len(ts)} | "
+            f"{hide:.0%} |"
         )
     return lines
 
@@ -167,8 +188,10 @@ def main() -> None:
     by_scn: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for t in doc["trials"]:
         by_scn[t["scenario"]].append(t)
+    lattice_mm3: dict[str, float] = {}
     for sid, ts in by_scn.items():
         world = build_world(scenarios[sid], cfg)
+        lattice_mm3[sid] = len(world.query_points_mm) * cfg.map.lattice_mm**3
         for t in ts:
             d = diagnose_trial(world, t)
             per[t["method"]].append(d)
@@ -196,7 +219,7 @@ def main() -> None:
             f"{r['tail_share']:.0%} | {r['coverage']:.0%} |"
         )
     if doc["config"]["episode"]["stop"]["rule"] == "map":
-        md += ["", "## Map stop rule", "", *stop_table(doc["trials"], methods)]
+        md += ["", "## Map stop rule", "", *stop_table(doc["trials"], methods, lattice_mm3)]
     (out / "diagnosis.md").write_text("\n".join(md) + "\n")
     (out / "diagnosis.json").write_text(json.dumps({"summary": table, "trials": rows}, indent=1))
     _figures(out, methods, per)

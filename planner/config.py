@@ -28,9 +28,10 @@ METHODS = (
     "astar-distance",
     "dijkstra-ei",
     "oracle",
-    # Beyond the paper (issue 5): a raster baseline and an information-rate planner.
+    # Beyond the paper (issue 5): a raster baseline and information-rate planners.
     "boustrophedon",
     "gain-rate",
+    "gain-lookahead",
 )
 
 
@@ -160,6 +161,15 @@ class StopConfig:
         prior value of a mean cone. Both must hold (set one to 1 to use only the other).
         Defaults (4 %, 5 %) were chosen on synthetic layouts 10–11, outside the
         benchmark's 0–9: they stop gain-rate runs at ≥ 99 % detection.
+    map_hideable : float
+        ... and so must the *hideable* volume: unobserved tissue that could still hold a
+        whole untouched tumor of radius ``min_tumor_radius_mm``
+        (:func:`planner.informed.hideable_points`), as a fraction of the query lattice.
+        Default 1 (off): the measure is recorded every iteration but does not stop.
+        Set it to 0 for the conservative rule "no pocket left that could hide a tumor".
+    min_tumor_radius_mm : float
+        Smallest tumor (all semi-axes at least this) the hideable measure looks for.
+        Default 4 mm, the synthetic generator's smallest semi-axis.
     """
 
     rule: Literal["oracle", "map"] = "oracle"
@@ -168,6 +178,8 @@ class StopConfig:
     max_iterations: int = 400
     map_residual: float = 0.04
     map_cone: float = 0.05
+    map_hideable: float = 1.0
+    min_tumor_radius_mm: float = 4.0
 
     def __post_init__(self) -> None:
         if self.rule not in ("oracle", "map"):
@@ -181,15 +193,21 @@ class StopConfig:
             raise ConfigError(
                 f"stop.max_iterations must be an integer >= 1, got {self.max_iterations!r}"
             )
-        for name in ("map_residual", "map_cone"):
+        _positive("stop.min_tumor_radius_mm", self.min_tumor_radius_mm)
+        for name in ("map_residual", "map_cone", "map_hideable"):
             value = getattr(self, name)
             ok = isinstance(value, int | float) and math.isfinite(value) and 0 <= value <= 1
             if not ok:
                 raise ConfigError(f"stop.{name} must be a fraction in [0, 1], got {value!r}")
 
-    def map_says_done(self, residual: float, best_cone: float) -> bool:
-        """The ``map`` rule on the two measures, each as a fraction of its prior value."""
-        return residual < self.map_residual and best_cone < self.map_cone
+    def map_says_done(self, residual: float, best_cone: float, hideable: float = 0.0) -> bool:
+        """The ``map`` rule on its measures, each as a fraction of its prior value
+        (``hideable`` of the query lattice; a threshold of 1 always passes)."""
+        return (
+            residual < self.map_residual
+            and best_cone < self.map_cone
+            and (hideable < self.map_hideable or self.map_hideable >= 1.0)
+        )
 
 
 @dataclass(frozen=True)

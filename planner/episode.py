@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from planner.acquisition import expected_improvement, vertex_values
 from planner.config import EpisodeConfig
 from planner.errors import ConfigError
-from planner.informed import map_stop_measures, prior_stop_measures
+from planner.informed import hideable_points, map_stop_measures, prior_stop_measures
 from planner.methods import PlanContext, make_planner
 from planner.metrics import auprc
 from planner.scenario import Scenario
@@ -67,6 +67,9 @@ class IterationRecord:
     residual_mm3: float = float("nan")
     #: Largest expected newly observed tumor volume of one cone (mm³; map stop rule).
     best_cone_mm3: float = float("nan")
+    #: Unobserved volume that could still hide a whole untouched tumor (mm³; see
+    #: :func:`planner.informed.hideable_points`).
+    hideable_mm3: float = float("nan")
 
 
 @dataclass
@@ -310,7 +313,10 @@ def run_episode(
         residual, best_cone = map_stop_measures(
             world.incidence, ep.occ, ep.observed, config.map.lattice_mm**3
         )
-        if stop.rule == "map" and stop.map_says_done(residual / ref[0], best_cone / ref[1]):
+        hide = float(hideable_points(world, ep.observed, stop.min_tumor_radius_mm).sum())
+        hide_frac = hide / max(1, len(ep.observed))
+        done = stop.map_says_done(residual / ref[0], best_cone / ref[1], hide_frac)
+        if stop.rule == "map" and done:
             reason = "map"
             break
         t0 = time.perf_counter()
@@ -341,6 +347,7 @@ def run_episode(
             new_points=n_new,
             residual_mm3=residual,
             best_cone_mm3=best_cone,
+            hideable_mm3=hide * config.map.lattice_mm**3,
         )
         records.append(rec)
         for key in timings:

@@ -170,6 +170,7 @@ def trial_record(result: EpisodeResult, start_index: int) -> dict[str, Any]:
                 "search_ms": r.search_ms,
                 "residual_mm3": r.residual_mm3,
                 "best_cone_mm3": r.best_cone_mm3,
+                "hideable_mm3": r.hideable_mm3,
             }
             for r in result.records
         ],

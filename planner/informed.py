@@ -31,14 +31,17 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import sparse
+from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from planner.methods import PlanContext, Planner, _ei_cost, gain_per_distance, unwind
+from planner.world import World
 
 __all__ = [
+    "GainLookahead",
     "GainRate",
     "expected_new_volume",
+    "hideable_points",
     "map_stop_measures",
     "path_new_volume",
     "prior_stop_measures",
@@ -142,6 +145,45 @@ def map_stop_measures(
     return float(w.sum()), float(gain.max()) if len(gain) else 0.0
 
 
+def hideable_points(
+    world: World, observed: NDArray[np.bool_], radius_mm: float
+) -> NDArray[np.bool_]:
+    """Unobserved query points that could belong to a tumor no cone has touched yet.
+
+    An untouched tumor lies wholly in unobserved tissue, and one whose semi-axes are all
+    at least ``radius_mm`` contains the ball of that radius about its centre. So its
+    centre is a point whose ``radius_mm`` ball is all unobserved (the morphological
+    erosion of the unobserved set by the ball), and its points lie in the union of those
+    balls (the opening). Tissue outside the opening — thin gaps between sensed swaths —
+    cannot hide such a tumor, however much of it is unobserved. Lattice cells outside
+    the organ or out of every cone's reach count as observed (no reachable tumor there).
+
+    Parameters
+    ----------
+    world : World — its query lattice (``world.lattice.ids``).
+    observed : (Q,) bool — query points already inside a sensed cone.
+    radius_mm : float — smallest tumor radius the survey must find (mm, > 0).
+
+    Returns
+    -------
+    (Q,) bool — the opening, restricted to the query points.
+    """
+    ids = world.lattice.ids
+    valid = ids >= 0
+    unobserved = np.zeros(ids.shape, dtype=bool)
+    unobserved[valid] = ~np.asarray(observed, dtype=bool)[ids[valid]]
+    r = radius_mm / world.lattice.spacing_mm
+    k = int(np.floor(r + 1e-9))
+    g = np.arange(-k, k + 1)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    ball = x**2 + y**2 + z**2 <= r**2 + 1e-9
+    centres = ndimage.binary_erosion(unobserved, structure=ball, border_value=0)
+    opening = ndimage.binary_dilation(centres, structure=ball) & unobserved
+    out = np.zeros(len(observed), dtype=bool)
+    out[ids[opening]] = True
+    return out
+
+
 def prior_stop_measures(
     incidence: sparse.csr_matrix, point_volume_mm3: float
 ) -> tuple[float, float]:
@@ -179,21 +221,25 @@ class GainRate(Planner):
     path_cost = "shortest"
     weight = "mass"
 
-    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
-        world = ctx.world
+    def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
+        """Per-lattice-point value of sensing it now (mm³): :func:`unobserved_weights`."""
         if ctx.occupancy is None or ctx.observed is None:
             raise ValueError(f"{self.name} needs the map occupancy and the observed mask")
         vq = ctx.config.map.lattice_mm**3
         if self.weight == "ei":  # the paper's EI, summed over the unsensed part of a cone
-            weights = np.where(ctx.observed, 0.0, ctx.ei if ctx.ei is not None else 0.0) * vq
-        else:
-            weights = unobserved_weights(ctx.occupancy, ctx.observed, vq, base_rate=self.base_rate)
+            return np.where(ctx.observed, 0.0, ctx.ei if ctx.ei is not None else 0.0) * vq
+        return unobserved_weights(ctx.occupancy, ctx.observed, vq, base_rate=self.base_rate)
+
+    def candidates_for(
+        self, ctx: PlanContext, current: int, weights: NDArray[np.float64]
+    ) -> list[tuple[float, int, list[int], float, float]]:
+        """The ``candidates`` best goals by cone gain per distance, re-scored by their
+        whole path: ``(rate, goal, path, length_mm, path_gain_mm3)``, best first."""
+        world = ctx.world
         gain = np.asarray(world.incidence @ weights).ravel()
         score, pred = gain_per_distance(world, gain, current, self.offset_mm)
         order = np.argsort(-score, kind="stable")[: self.candidates]
         order = order[score[order] > 0]
-        if len(order) == 0:
-            return [current], current
         if self.path_cost == "ei":  # the paper's edge cost U = dist + λ U_EI
             _, pred = csgraph.dijkstra(
                 world.graph.matrix(world.edge_lengths_mm + _ei_cost(ctx)),
@@ -201,12 +247,91 @@ class GainRate(Planner):
                 indices=current,
                 return_predecessors=True,
             )
-        best, best_rate, best_path = -1, -1.0, [current]
-        pos = world.positions_mm
+        out = []
         for v in order.tolist():
             path = unwind(pred, current, v)
-            length = float(np.linalg.norm(np.diff(pos[path], axis=0), axis=1).sum())
-            rate = path_new_volume(world.incidence, path[1:], weights) / (length + self.offset_mm)
+            length = _path_length(world.positions_mm, path)
+            g = path_new_volume(world.incidence, path[1:], weights)
+            out.append((g / (length + self.offset_mm), v, path, length, g))
+        out.sort(key=lambda t: -t[0])  # stable: ties keep the cone-score order
+        return out
+
+    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
+        cands = self.candidates_for(ctx, current, self.weights(ctx))
+        if not cands:
+            return [current], current
+        _, best, best_path, _, _ = cands[0]
+        return best_path, best
+
+
+def _path_length(positions: NDArray[np.float64], path: list[int]) -> float:
+    return float(np.linalg.norm(np.diff(positions[path], axis=0), axis=1).sum())
+
+
+def _cone_union(incidence: sparse.csr_matrix, rows: list[int]) -> NDArray[np.int64]:
+    ip = incidence.indptr
+    if not rows:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(np.concatenate([incidence.indices[ip[r] : ip[r + 1]] for r in rows]))
+
+
+class GainLookahead(GainRate):
+    """:class:`GainRate` with a two-goal lookahead (orienteering over gain peaks).
+
+    Each of the ``first_k`` best first goals (by whole-path rate, as in
+    :class:`GainRate`) is scored by the best *pair* it can start: its path, then the
+    best of the ``second_k`` next goals from there, with the first path's cones
+    already sensed. The pair's rate is ``(G₁ + G₂ | path₁) / (L₁ + L₂ + c)``; a goal
+    whose path leaves a rich second goal next door beats one that leads the probe
+    away from everything else (the myopic goals the diagnosis measured). A goal may
+    also stand alone (its single rate), so the lookahead never scores a goal lower
+    than :class:`GainRate` does. The probe replans every 10 mm: the measure reacts to
+    a tumor found a few millimetres ago (measured on synthetic layouts outside the
+    benchmark: 10 mm beat 20 and 30 mm).
+    """
+
+    name = "gain-lookahead"
+    replan_mm: float | None = 10.0
+    first_k = 8
+    second_k = 8
+
+    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
+        world = ctx.world
+        weights = self.weights(ctx)
+        cands = self.candidates_for(ctx, current, weights)
+        if not cands:
+            return [current], current
+        inc, csc = world.incidence, _csc(world)
+        gain = np.asarray(inc @ weights).ravel()
+        best, best_rate, best_path = -1, -1.0, [current]
+        for rate1, v, path, l1, g1 in cands[: self.first_k]:
+            seen = _cone_union(inc, path[1:])
+            w2 = weights.copy()
+            w2[seen] = 0.0
+            # Gain of every cone once path₁ is sensed: subtract what path₁ took.
+            gain2 = gain - np.asarray(csc[:, seen] @ weights[seen]).ravel()
+            s2, pred2 = gain_per_distance(world, gain2, v, self.offset_mm)
+            order2 = np.argsort(-s2, kind="stable")[: self.second_k]
+            rate = rate1
+            for u in order2[s2[order2] > 0].tolist():
+                p2 = unwind(pred2, v, u)
+                l2 = _path_length(world.positions_mm, p2)
+                g2 = path_new_volume(inc, p2[1:], w2)
+                rate = max(rate, (g1 + g2) / (l1 + l2 + self.offset_mm))
             if rate > best_rate + 1e-12:
                 best, best_rate, best_path = v, rate, path
         return best_path, best
+
+
+_CSC: dict[int, tuple[sparse.csr_matrix, sparse.csc_matrix]] = {}
+
+
+def _csc(world: World) -> sparse.csc_matrix:
+    """The world's incidence in column form (cached per world: column slices are cheap)."""
+    hit = _CSC.get(id(world))
+    if hit is None or hit[0] is not world.incidence:
+        if len(_CSC) > 4:
+            _CSC.clear()
+        hit = (world.incidence, world.incidence.tocsc())
+        _CSC[id(world)] = hit
+    return hit[1]

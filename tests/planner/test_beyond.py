@@ -174,3 +174,120 @@ def test_boustrophedon_chunks_follow_the_route():
         current = path[-1]
     assert walked == planner._route
     assert Cone().radius_mm > 0
+
+
+def _fork_world():
+    """A hand-built fork: the probe at c = (0, 0); a dead end a = (-10, 0) with 0.5 of
+    value; b1 = (10, 0) with 0.4 and b2 = (10, 10) with 0.4, b2 also joined straight to
+    c (14.1 mm). Each vertex's cone sees exactly its own lattice point."""
+    from types import SimpleNamespace
+
+    from planner.search import Graph
+
+    pos = np.array([[0, 0, 0], [-10, 0, 0], [10, 0, 0], [10, 10, 0]], dtype=float)
+    edges = np.array([[0, 1], [0, 2], [2, 3], [0, 3]])
+    lengths = np.linalg.norm(pos[edges[:, 0]] - pos[edges[:, 1]], axis=1)
+    inc = sparse.identity(4, dtype=bool, format="csr")
+    world = SimpleNamespace(
+        positions_mm=pos,
+        edges=edges,
+        edge_lengths_mm=lengths,
+        graph=Graph(4, edges),
+        incidence=inc,
+    )
+    occ = np.array([0.0, 0.5, 0.4, 0.4])  # value per point, with base_rate ½ = identity
+    from planner.methods import PlanContext
+
+    ctx = PlanContext(
+        world=world,  # type: ignore[arg-type]
+        config=EpisodeConfig(),
+        g=np.zeros(4),
+        detected=np.zeros(0, bool),
+        occupancy=occ,
+        observed=np.zeros(4, bool),
+    )
+    return ctx
+
+
+def test_lookahead_prefers_the_goal_that_opens_a_second_one():
+    from planner.informed import GainLookahead, GainRate
+
+    ctx = _fork_world()
+    greedy, ahead = GainRate(), GainLookahead()
+    greedy.base_rate = ahead.base_rate = 0.5
+    # One step (c = 10 mm): a = 0.5/20 = 0.025 beats b1 = 0.4/20 and b2 = 0.4/24.1.
+    assert greedy.next_path(ctx, 0) == ([0, 1], 1)
+    # Pairs: b1 then b2 = 0.8/30 = 0.0267 beats a alone (0.025) and a then b1
+    # (0.9/40 = 0.0225): the lookahead goes to b1, leaving b2 next door.
+    assert ahead.next_path(ctx, 0) == ([0, 2], 2)
+    # Nothing left to sense: both are stuck at the current vertex.
+    ctx.observed[:] = True
+    assert greedy.next_path(ctx, 0) == ([0], 0) and ahead.next_path(ctx, 0) == ([0], 0)
+
+
+def test_lookahead_second_step_gain_equals_recomputation():
+    from planner.informed import _cone_union, _csc
+
+    world = World(tiny_scenario(), tiny_config())
+    rng = np.random.default_rng(0)
+    w = rng.random(world.incidence.shape[1])
+    path = [0, 1, 2, 27]
+    seen = _cone_union(world.incidence, path)
+    w2 = w.copy()
+    w2[seen] = 0.0
+    gain = np.asarray(world.incidence @ w).ravel()
+    fast = gain - np.asarray(_csc(world)[:, seen] @ w[seen]).ravel()
+    np.testing.assert_allclose(fast, np.asarray(world.incidence @ w2).ravel(), atol=1e-9)
+
+
+def test_lookahead_episode_reaches_the_target():
+    res = run_episode(tiny_scenario(), "gain-lookahead", config=tiny_config(), seed=3)
+    assert res.reached and res.stop_reason == "target"
+    steps = set(zip(res.path, res.path[1:], strict=False))
+    edges = {tuple(e) for e in tiny_scenario().workspace.edges.tolist()}
+    assert all((u, v) in edges or (v, u) in edges for u, v in steps if u != v)
+
+
+def _block_world(shape=(7, 7, 7), spacing=4.0):
+    from types import SimpleNamespace
+
+    ids = np.arange(int(np.prod(shape))).reshape(shape)
+    return SimpleNamespace(lattice=SimpleNamespace(ids=ids, spacing_mm=spacing)), ids
+
+
+def test_hideable_points_hand_worked():
+    from planner.informed import hideable_points
+
+    world, ids = _block_world()
+    q = ids.size
+    obs = np.zeros(q, bool)
+    # Nothing sensed: the 4 mm ball is the 6-neighbour star, so the centres are the
+    # 5³ = 125 interior cells and the opening adds the 6 × 5² = 150 face cells; the
+    # 12 × 5 edge cells and 8 corners lie in no star inside the block.
+    hide = hideable_points(world, obs, 4.0)
+    assert hide.sum() == 125 + 150 == q - 60 - 8
+    # A 1-cell unobserved slab between sensed tissue cannot hide a 4 mm tumor ...
+    obs[:] = True
+    obs[ids[:, :, 3].ravel()] = False
+    assert not hideable_points(world, obs, 4.0).any()
+    # ... a 3-cell slab can (its middle layer holds the centres), but not a 9 mm tumor.
+    obs[ids[:, :, 2:5].ravel()] = False
+    assert hideable_points(world, obs, 4.0).sum() > 0
+    assert not hideable_points(world, obs, 9.0).any()
+    # Everything sensed: nothing can hide.
+    obs[:] = True
+    assert not hideable_points(world, obs, 4.0).any()
+    # Cells outside the lattice (id -1) count as sensed.
+    ids2 = ids.copy()
+    ids2[3, 3, 3] = -1
+    world.lattice.ids = ids2
+    obs2 = np.zeros(q, bool)
+    assert not hideable_points(world, obs2, 4.0)[ids[3, 3, 3]]
+
+
+def test_hideable_threshold_in_the_map_rule():
+    stop = StopConfig(rule="map", map_residual=1.0, map_cone=1.0, map_hideable=0.1)
+    assert stop.map_says_done(0.5, 0.5, 0.05) and not stop.map_says_done(0.5, 0.5, 0.2)
+    assert StopConfig(rule="map", map_residual=1.0, map_cone=1.0).map_says_done(0.5, 0.5, 0.9)
+    with pytest.raises(ConfigError, match="min_tumor_radius_mm"):
+        StopConfig(min_tumor_radius_mm=0.0)
