@@ -32,6 +32,7 @@ METHODS = (
     "boustrophedon",
     "gain-rate",
     "gain-lookahead",
+    "gain-hideable",
 )
 
 

@@ -38,6 +38,7 @@ from planner.methods import PlanContext, Planner, _ei_cost, gain_per_distance, u
 from planner.world import World
 
 __all__ = [
+    "GainHideable",
     "GainLookahead",
     "GainRate",
     "expected_new_volume",
@@ -321,6 +322,34 @@ class GainLookahead(GainRate):
             if rate > best_rate + 1e-12:
                 best, best_rate, best_path = v, rate, path
         return best_path, best
+
+
+class GainHideable(GainRate):
+    """:class:`GainRate` that ignores tissue which can hide nothing: only unobserved
+    points that could belong to a whole untouched tumor (:func:`hideable_points`, radius
+    ``stop.min_tumor_radius_mm``) or where the map sees evidence of tumor carry value.
+
+    The diagnosis found low-yield travel over thin unsensed gaps between swaths; a
+    tumor of at least that radius cannot fit in them, and a found tumor's unsensed part
+    shows as evidence. Weights are the calibrated occupancy ``μ'`` (as
+    :class:`GainRate`) where ``hideable or μ' > evidence · ρ`` and 0 elsewhere. Replans
+    every 20 mm. Both choices (the mask, 20 mm) were measured on 100 trials of synthetic
+    layouts outside the benchmark (seed 1): 0.87× the length of :class:`GainRate`.
+    """
+
+    name = "gain-hideable"
+    replan_mm: float | None = 20.0
+    #: ``μ' > evidence · ρ`` counts as evidence of tumor (likelihood ratio ≳ 2).
+    evidence = 2.0
+
+    def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
+        if ctx.occupancy is None or ctx.observed is None:
+            raise ValueError(f"{self.name} needs the map occupancy and the observed mask")
+        vq = ctx.config.map.lattice_mm**3
+        mu = calibrate(ctx.occupancy, self.base_rate)
+        hide = hideable_points(ctx.world, ctx.observed, ctx.config.stop.min_tumor_radius_mm)
+        keep = (hide | (mu > self.evidence * self.base_rate)) & ~ctx.observed
+        return np.where(keep, mu * vq, 0.0)
 
 
 _CSC: dict[int, tuple[sparse.csr_matrix, sparse.csc_matrix]] = {}

@@ -215,9 +215,9 @@ def _planners() -> dict[str, type[Planner]]:
     this module) after the paper's methods."""
     if len(_PLANNERS) < len(METHODS):
         from planner.coverage import Boustrophedon
-        from planner.informed import GainLookahead, GainRate
+        from planner.informed import GainHideable, GainLookahead, GainRate
 
-        for p in (Boustrophedon, GainRate, GainLookahead):
+        for p in (Boustrophedon, GainRate, GainLookahead, GainHideable):
             _PLANNERS.setdefault(p.name, p)
         assert tuple(_PLANNERS) == METHODS
     return _PLANNERS
