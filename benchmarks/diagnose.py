@@ -18,7 +18,10 @@ vertex cones of the path, in order) and measures, up to the detection target's c
   distance between its end points (1 = geodesic; the EI term of the edge cost pushes
   it up);
 - **tail share** — ``(L95 − L80) / L95``: the share of the length spent between 80 %
-  and 95 % detection (late discovery of the last tumor).
+  and 95 % detection (late discovery of the last tumor);
+- **hideable at 95 %** — share of the query lattice that could still hold a whole
+  untouched tumor of the stop rule's minimum radius just before the crossing (from the
+  ``hideable_mm3`` records): what a planner without ground truth cannot yet rule out.
 
 Writes ``diagnosis.md`` (per-method means), ``diagnosis.json`` (per trial),
 ``goal_jumps.png`` and ``losses.png``; with a ``--stop map`` run, also the stop-rule
@@ -208,15 +211,25 @@ def main() -> None:
         "95% crossing (or the end of the trial).",
         "",
         "| method | arc (cm) | goal jump (mm) | abandoned goals | re-sensing (no new point) "
-        "| low-yield (<5% new) | detour | tail 80→95% | lattice seen |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| low-yield (<5% new) | detour | tail 80→95% | lattice seen | hideable at 95% |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    hideable = {
+        m: _mean(
+            [
+                hideable_at_crossing(t, lattice_mm3[t["scenario"]])
+                for t in doc["trials"]
+                if t["method"] == m
+            ]
+        )
+        for m in methods
+    }
     for m in methods:
         r = table[m]
         md.append(
             f"| {m} | {arc[m] / 10:.1f} | {r['goal_jump_mm']:.0f} | {r['abandoned']:.0%} | "
             f"{r['resense']:.0%} | {r['low_yield']:.0%} | {r['detour']:.2f} | "
-            f"{r['tail_share']:.0%} | {r['coverage']:.0%} |"
+            f"{r['tail_share']:.0%} | {r['coverage']:.0%} | {hideable[m]:.0%} |"
         )
     if doc["config"]["episode"]["stop"]["rule"] == "map":
         md += ["", "## Map stop rule", "", *stop_table(doc["trials"], methods, lattice_mm3)]

@@ -291,3 +291,32 @@ def test_hideable_threshold_in_the_map_rule():
     assert StopConfig(rule="map", map_residual=1.0, map_cone=1.0).map_says_done(0.5, 0.5, 0.9)
     with pytest.raises(ConfigError, match="min_tumor_radius_mm"):
         StopConfig(min_tumor_radius_mm=0.0)
+
+
+def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
+    from planner.informed import GainHideable, calibrate
+    from planner.methods import PlanContext
+
+    world, ids = _block_world()
+    q = ids.size
+    observed = np.ones(q, bool)
+    observed[ids[:, :, 3].ravel()] = False  # a 1-cell gap: hides no 4 mm tumor
+    observed[ids[1:6, 1:6, 4:7].ravel()] = False  # a 5×5×3 pocket above the gap
+    occ = np.full(q, 0.5)
+    occ[ids[3, 0, 3]] = 0.99  # evidence in the thin gap (next to a found tumor)
+    ctx = PlanContext(
+        world=world,  # type: ignore[arg-type]
+        config=EpisodeConfig(),
+        g=np.zeros(0),
+        detected=np.zeros(0, bool),
+        occupancy=occ,
+        observed=observed,
+    )
+    planner = GainHideable()
+    w = planner.weights(ctx)
+    vq = 4.0**3
+    mu = calibrate(occ, planner.base_rate)
+    assert w[ids[3, 0, 3]] == pytest.approx(mu[ids[3, 0, 3]] * vq)  # evidence kept
+    assert w[ids[0, 6, 3]] == 0.0  # thin gap, no evidence: nothing can hide there
+    assert w[ids[3, 3, 5]] == pytest.approx(mu[ids[3, 3, 5]] * vq)  # inside the pocket
+    assert (w[observed] == 0).all()
