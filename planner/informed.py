@@ -335,6 +335,9 @@ class GainHideable(GainRate):
     :class:`GainRate`) where ``hideable or μ' > evidence · ρ`` and 0 elsewhere. Replans
     every 20 mm. Both choices (the mask, 20 mm) were measured on 100 trials of synthetic
     layouts outside the benchmark (seed 1): 0.87× the length of :class:`GainRate`.
+    When the mask is empty (a tumor smaller than the radius may remain in a thin gap)
+    the weights fall back to :class:`GainRate`'s, so the probe keeps searching; without
+    the fallback 9 of 10 trials on a five-tumor phantom stopped "stuck" at ~90 %.
     """
 
     name = "gain-hideable"
@@ -349,6 +352,11 @@ class GainHideable(GainRate):
         mu = calibrate(ctx.occupancy, self.base_rate)
         hide = hideable_points(ctx.world, ctx.observed, ctx.config.stop.min_tumor_radius_mm)
         keep = (hide | (mu > self.evidence * self.base_rate)) & ~ctx.observed
+        if not keep.any():
+            # Nothing left that could hide a tumor of the minimum radius and no evidence:
+            # a smaller tumor may still sit in a thin gap, so value every unobserved
+            # point as gain-rate does rather than stopping short ("stuck").
+            return super().weights(ctx)
         return np.where(keep, mu * vq, 0.0)
 
 

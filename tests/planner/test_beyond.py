@@ -320,3 +320,23 @@ def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
     assert w[ids[0, 6, 3]] == 0.0  # thin gap, no evidence: nothing can hide there
     assert w[ids[3, 3, 5]] == pytest.approx(mu[ids[3, 3, 5]] * vq)  # inside the pocket
     assert (w[observed] == 0).all()
+
+
+def test_gain_hideable_falls_back_when_nothing_can_hide():
+    from planner.informed import GainHideable, GainRate
+    from planner.methods import PlanContext
+
+    world, ids = _block_world()
+    observed = np.ones(ids.size, bool)
+    observed[ids[:, :, 3].ravel()] = False  # only a thin gap is left, no evidence
+    ctx = PlanContext(
+        world=world,  # type: ignore[arg-type]
+        config=EpisodeConfig(),
+        g=np.zeros(0),
+        detected=np.zeros(0, bool),
+        occupancy=np.full(ids.size, 0.5),
+        observed=observed,
+    )
+    w = GainHideable().weights(ctx)
+    np.testing.assert_allclose(w, GainRate().weights(ctx))
+    assert (w[~observed] > 0).all()
