@@ -146,6 +146,7 @@ class _Episode:
         self.g = np.zeros(world.graph.n)
         self.ei = np.zeros(len(world.query_points_mm))
         self.occ = np.full(len(world.query_points_mm), 0.5)
+        self.hideable: NDArray[np.bool_] | None = None
 
     def context(self) -> PlanContext:
         """What a planner sees now: the map's values and the probe's record, no truth
@@ -158,6 +159,7 @@ class _Episode:
             occupancy=self.occ,
             observed=self.observed,
             ei=self.ei,
+            hideable=self.hideable,
         )
 
     @property
@@ -313,7 +315,8 @@ def run_episode(
         residual, best_cone = map_stop_measures(
             world.incidence, ep.occ, ep.observed, config.map.lattice_mm**3
         )
-        hide = float(hideable_points(world, ep.observed, stop.min_tumor_radius_mm).sum())
+        ep.hideable = hideable_points(world, ep.observed, stop.min_tumor_radius_mm)
+        hide = float(ep.hideable.sum())
         hide_frac = hide / max(1, len(ep.observed))
         done = stop.map_says_done(residual / ref[0], best_cone / ref[1], hide_frac)
         if stop.rule == "map" and done:

@@ -118,12 +118,17 @@ def path_new_volume(
     ``weights`` are :func:`unobserved_weights`; a lattice point seen by several cones
     of the path counts once.
     """
-    rows = np.asarray(path, dtype=np.int64)
-    if len(rows) == 0:
-        return 0.0
+    return float(weights[_cone_union(incidence, path)].sum())
+
+
+def _cone_union(
+    incidence: sparse.csr_matrix, rows: list[int] | NDArray[np.int64]
+) -> NDArray[np.int64]:
+    """Lattice points inside any of the cones of vertices ``rows`` (sorted, unique)."""
     ip = incidence.indptr
-    cols = np.concatenate([incidence.indices[ip[r] : ip[r + 1]] for r in rows])
-    return float(weights[np.unique(cols)].sum())
+    if len(rows) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(np.concatenate([incidence.indices[ip[r] : ip[r + 1]] for r in rows]))
 
 
 def map_stop_measures(
@@ -232,12 +237,16 @@ class GainRate(Planner):
         return unobserved_weights(ctx.occupancy, ctx.observed, vq, base_rate=self.base_rate)
 
     def candidates_for(
-        self, ctx: PlanContext, current: int, weights: NDArray[np.float64]
+        self,
+        ctx: PlanContext,
+        current: int,
+        weights: NDArray[np.float64],
+        gain: NDArray[np.float64],
     ) -> list[tuple[float, int, list[int], float, float]]:
-        """The ``candidates`` best goals by cone gain per distance, re-scored by their
-        whole path: ``(rate, goal, path, length_mm, path_gain_mm3)``, best first."""
+        """The ``candidates`` best goals by cone gain (``gain = incidence @ weights``)
+        per distance, re-scored by their whole path: ``(rate, goal, path, length_mm,
+        path_gain_mm3)``, best first."""
         world = ctx.world
-        gain = np.asarray(world.incidence @ weights).ravel()
         score, pred = gain_per_distance(world, gain, current, self.offset_mm)
         order = np.argsort(-score, kind="stable")[: self.candidates]
         order = order[score[order] > 0]
@@ -258,7 +267,9 @@ class GainRate(Planner):
         return out
 
     def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
-        cands = self.candidates_for(ctx, current, self.weights(ctx))
+        weights = self.weights(ctx)
+        gain = np.asarray(ctx.world.incidence @ weights).ravel()
+        cands = self.candidates_for(ctx, current, weights, gain)
         if not cands:
             return [current], current
         _, best, best_path, _, _ = cands[0]
@@ -267,13 +278,6 @@ class GainRate(Planner):
 
 def _path_length(positions: NDArray[np.float64], path: list[int]) -> float:
     return float(np.linalg.norm(np.diff(positions[path], axis=0), axis=1).sum())
-
-
-def _cone_union(incidence: sparse.csr_matrix, rows: list[int]) -> NDArray[np.int64]:
-    ip = incidence.indptr
-    if not rows:
-        return np.zeros(0, dtype=np.int64)
-    return np.unique(np.concatenate([incidence.indices[ip[r] : ip[r + 1]] for r in rows]))
 
 
 class GainLookahead(GainRate):
@@ -299,11 +303,11 @@ class GainLookahead(GainRate):
     def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
         world = ctx.world
         weights = self.weights(ctx)
-        cands = self.candidates_for(ctx, current, weights)
+        inc, csc = world.incidence, world.incidence_csc
+        gain = np.asarray(inc @ weights).ravel()
+        cands = self.candidates_for(ctx, current, weights, gain)
         if not cands:
             return [current], current
-        inc, csc = world.incidence, _csc(world)
-        gain = np.asarray(inc @ weights).ravel()
         best, best_rate, best_path = -1, -1.0, [current]
         for rate1, v, path, l1, g1 in cands[: self.first_k]:
             seen = _cone_union(inc, path[1:])
@@ -346,29 +350,16 @@ class GainHideable(GainRate):
     evidence = 2.0
 
     def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
-        if ctx.occupancy is None or ctx.observed is None:
-            raise ValueError(f"{self.name} needs the map occupancy and the observed mask")
-        vq = ctx.config.map.lattice_mm**3
-        mu = calibrate(ctx.occupancy, self.base_rate)
-        hide = hideable_points(ctx.world, ctx.observed, ctx.config.stop.min_tumor_radius_mm)
-        keep = (hide | (mu > self.evidence * self.base_rate)) & ~ctx.observed
+        w = super().weights(ctx)  # μ' · v_q where unobserved, 0 where observed
+        hide = ctx.hideable
+        if hide is None:
+            radius = ctx.config.stop.min_tumor_radius_mm
+            hide = hideable_points(ctx.world, ctx.observed, radius)  # type: ignore[arg-type]
+        evidence = self.evidence * self.base_rate * ctx.config.map.lattice_mm**3
+        keep = (hide | (w > evidence)) & (w > 0)
         if not keep.any():
             # Nothing left that could hide a tumor of the minimum radius and no evidence:
             # a smaller tumor may still sit in a thin gap, so value every unobserved
             # point as gain-rate does rather than stopping short ("stuck").
-            return super().weights(ctx)
-        return np.where(keep, mu * vq, 0.0)
-
-
-_CSC: dict[int, tuple[sparse.csr_matrix, sparse.csc_matrix]] = {}
-
-
-def _csc(world: World) -> sparse.csc_matrix:
-    """The world's incidence in column form (cached per world: column slices are cheap)."""
-    hit = _CSC.get(id(world))
-    if hit is None or hit[0] is not world.incidence:
-        if len(_CSC) > 4:
-            _CSC.clear()
-        hit = (world.incidence, world.incidence.tocsc())
-        _CSC[id(world)] = hit
-    return hit[1]
+            return w
+        return np.where(keep, w, 0.0)

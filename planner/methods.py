@@ -54,6 +54,10 @@ class PlanContext:
     observed: NDArray[np.bool_] | None = None
     #: (Q,) expected improvement at the query lattice.
     ei: NDArray[np.float64] | None = None
+    #: (Q,) bool: unobserved points that could hide an untouched tumor of radius
+    #: ``config.stop.min_tumor_radius_mm`` (:func:`planner.informed.hideable_points`),
+    #: as the episode measured it this iteration (None: the planner computes it).
+    hideable: NDArray[np.bool_] | None = None
 
 
 def choose_goal(world: World, g: NDArray[np.float64], current: int) -> int:

@@ -107,6 +107,7 @@ class World:
         self.phi: sparse.csr_matrix = probe.features(self.query_points_mm)
         self.phi_sq: sparse.csr_matrix = self.phi.multiply(self.phi).tocsr()
         self._eval_phi: sparse.csr_matrix | None = None
+        self._incidence_csc: sparse.csc_matrix | None = None
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ helpers
@@ -120,6 +121,14 @@ class World:
             if self._eval_phi is None:
                 self._eval_phi = self.new_map().features(self.scenario.anatomy.eval_points_mm)
             return self._eval_phi
+
+    @property
+    def incidence_csc(self) -> sparse.csc_matrix:
+        """``incidence`` in column form (built once: column slices are cheap)."""
+        with self._lock:
+            if self._incidence_csc is None:
+                self._incidence_csc = self.incidence.tocsc()
+            return self._incidence_csc
 
     def sense(
         self,

@@ -176,6 +176,20 @@ def test_boustrophedon_chunks_follow_the_route():
     assert Cone().radius_mm > 0
 
 
+def _map_ctx(world, occupancy, observed):
+    """A planner context on a hand-built world: map values only, no truth."""
+    from planner.methods import PlanContext
+
+    return PlanContext(
+        world=world,
+        config=EpisodeConfig(),
+        g=np.zeros(len(occupancy)),
+        detected=np.zeros(0, bool),
+        occupancy=occupancy,
+        observed=observed,
+    )
+
+
 def _fork_world():
     """A hand-built fork: the probe at c = (0, 0); a dead end a = (-10, 0) with 0.5 of
     value; b1 = (10, 0) with 0.4 and b2 = (10, 10) with 0.4, b2 also joined straight to
@@ -194,19 +208,10 @@ def _fork_world():
         edge_lengths_mm=lengths,
         graph=Graph(4, edges),
         incidence=inc,
+        incidence_csc=inc.tocsc(),
     )
     occ = np.array([0.0, 0.5, 0.4, 0.4])  # value per point, with base_rate ½ = identity
-    from planner.methods import PlanContext
-
-    ctx = PlanContext(
-        world=world,  # type: ignore[arg-type]
-        config=EpisodeConfig(),
-        g=np.zeros(4),
-        detected=np.zeros(0, bool),
-        occupancy=occ,
-        observed=np.zeros(4, bool),
-    )
-    return ctx
+    return _map_ctx(world, occ, np.zeros(4, bool))
 
 
 def test_lookahead_prefers_the_goal_that_opens_a_second_one():
@@ -226,7 +231,7 @@ def test_lookahead_prefers_the_goal_that_opens_a_second_one():
 
 
 def test_lookahead_second_step_gain_equals_recomputation():
-    from planner.informed import _cone_union, _csc
+    from planner.informed import _cone_union
 
     world = World(tiny_scenario(), tiny_config())
     rng = np.random.default_rng(0)
@@ -236,7 +241,7 @@ def test_lookahead_second_step_gain_equals_recomputation():
     w2 = w.copy()
     w2[seen] = 0.0
     gain = np.asarray(world.incidence @ w).ravel()
-    fast = gain - np.asarray(_csc(world)[:, seen] @ w[seen]).ravel()
+    fast = gain - np.asarray(world.incidence_csc[:, seen] @ w[seen]).ravel()
     np.testing.assert_allclose(fast, np.asarray(world.incidence @ w2).ravel(), atol=1e-9)
 
 
@@ -295,7 +300,6 @@ def test_hideable_threshold_in_the_map_rule():
 
 def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
     from planner.informed import GainHideable, calibrate
-    from planner.methods import PlanContext
 
     world, ids = _block_world()
     q = ids.size
@@ -304,14 +308,7 @@ def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
     observed[ids[1:6, 1:6, 4:7].ravel()] = False  # a 5×5×3 pocket above the gap
     occ = np.full(q, 0.5)
     occ[ids[3, 0, 3]] = 0.99  # evidence in the thin gap (next to a found tumor)
-    ctx = PlanContext(
-        world=world,  # type: ignore[arg-type]
-        config=EpisodeConfig(),
-        g=np.zeros(0),
-        detected=np.zeros(0, bool),
-        occupancy=occ,
-        observed=observed,
-    )
+    ctx = _map_ctx(world, occ, observed)
     planner = GainHideable()
     w = planner.weights(ctx)
     vq = 4.0**3
@@ -324,19 +321,11 @@ def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
 
 def test_gain_hideable_falls_back_when_nothing_can_hide():
     from planner.informed import GainHideable, GainRate
-    from planner.methods import PlanContext
 
     world, ids = _block_world()
     observed = np.ones(ids.size, bool)
     observed[ids[:, :, 3].ravel()] = False  # only a thin gap is left, no evidence
-    ctx = PlanContext(
-        world=world,  # type: ignore[arg-type]
-        config=EpisodeConfig(),
-        g=np.zeros(0),
-        detected=np.zeros(0, bool),
-        occupancy=np.full(ids.size, 0.5),
-        observed=observed,
-    )
+    ctx = _map_ctx(world, np.full(ids.size, 0.5), observed)
     w = GainHideable().weights(ctx)
     np.testing.assert_allclose(w, GainRate().weights(ctx))
     assert (w[~observed] > 0).all()
