@@ -1,18 +1,17 @@
 """The anatomy region under the workspace: truth resampling, reach box, evaluation points.
 
 The ground truth is resampled (nearest neighbour) onto a world-aligned grid of
-``truth_spacing_mm`` voxels, so :meth:`planner.scenario.LabelVolume.lookup` works in
+``truth_spacing_mm`` voxels, so :meth:`anatomap.planner.scenario.LabelVolume.lookup` works in
 world millimetres whatever the original orientation and anisotropy.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from anatomap.planner.geometry.cone import Cone
+from anatomap.planner.geometry.points import in_reach, lattice_points
+from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Anatomy, LabelVolume, Workspace
 from numpy.typing import NDArray
-
-from planner.geometry import in_reach, lattice_points
-from planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Anatomy, LabelVolume, Workspace
-from planner.sensor import Cone
 
 __all__ = ["crop_truth", "evaluation_region", "reach_bounds", "resample_nearest"]
 

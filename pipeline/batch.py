@@ -1,6 +1,6 @@
 """Batch ingestion over a :class:`concurrent.futures.Executor`.
 
-Each case runs :func:`pipeline.ingest.ingest_pair` in a worker (a local process pool by
+Each case runs :func:`anatomap.pipeline.ingest.ingest_pair` in a worker (a local process pool by
 default; any executor works, e.g. ``distributed.Client(addr).get_executor()``). A failed
 case does not stop the batch: its error is written to
 ``<store>/_ingest/failures/<case>.json``. The batch is resumable: scenario ids derive
@@ -10,20 +10,19 @@ store and skipped. The last batch's report is ``<store>/_ingest/last-report.json
 
 from __future__ import annotations
 
-import json
 import os
 import time
 import traceback
-import uuid
 from collections.abc import Iterable, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.discovery import Case, explicit_case
-from pipeline.ingest import IngestParams, ingest_pair
-from planner.errors import AnatomapError
+from anatomap.pipeline.discovery import Case, explicit_case
+from anatomap.pipeline.ingest import IngestParams, ingest_pair
+from anatomap.planner.errors import AnatomapError
+from anatomap.planner.storage import atomic_write_json
 
 __all__ = ["BatchReport", "CaseOutcome", "ingest_many", "run_case", "sweep_stale_temp"]
 
@@ -101,13 +100,10 @@ class BatchReport:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as indented, key-sorted JSON to ``path`` (creating its directory),
+    atomically (:func:`anatomap.planner.storage.atomic_write_json`)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True, default=str)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_json(path, data, indent=2, sort_keys=True, default=str)
 
 
 def run_case(case: Case, store: str, params: IngestParams | None = None) -> CaseOutcome:
@@ -150,7 +146,7 @@ def run_case(case: Case, store: str, params: IngestParams | None = None) -> Case
 def sweep_stale_temp(store: Path, *, older_than_s: float = 600.0) -> list[str]:
     """Remove temporary scenario folders a killed writer left behind; return their names.
 
-    :func:`planner.scenario.save_scenario` writes into ``.tmp-*`` and renames; a kill in
+    :func:`anatomap.planner.scenario.save_scenario` writes into ``.tmp-*`` and renames; a kill in
     between leaves the folder (never visible as a scenario). Only folders untouched for
     ``older_than_s`` are removed, so a concurrent writer is never disturbed.
     """

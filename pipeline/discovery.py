@@ -21,7 +21,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.errors import InputError
+from anatomap.pipeline.errors import InputError
 
 __all__ = ["Case", "discover", "discover_lits", "discover_msd", "explicit_case"]
 

@@ -6,7 +6,7 @@ fix the input (or pass the option that accepts it) without reading the code.
 
 from __future__ import annotations
 
-from planner.errors import AnatomapError
+from anatomap.planner.errors import AnatomapError
 
 __all__ = ["InputError"]
 

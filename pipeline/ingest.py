@@ -1,6 +1,6 @@
 """Ingest one volume/segmentation pair into a scenario store.
 
-:func:`build_scenario` turns a validated pair into a :class:`planner.scenario.Scenario`;
+:func:`build_scenario` turns a validated pair into a :class:`anatomap.planner.scenario.Scenario`;
 :func:`ingest_pair` adds validation, provenance and the store (idempotent: identical
 inputs and parameters map to the same scenario id, and an existing id is skipped).
 """
@@ -15,18 +15,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from pipeline.anatomy import crop_truth, evaluation_region, reach_bounds, resample_nearest
-from pipeline.discovery import explicit_case
-from pipeline.errors import InputError
-from pipeline.provenance import PIPELINE_VERSION, file_record, scenario_id_for
-from pipeline.surface import liver_mask, liver_surface
-from pipeline.tumors import sample_points, tumor_components
-from pipeline.validation import MAX_VOXELS, LoadedPair, check_image, load_pair
-from pipeline.workspace import WorkspaceParams, anterior_workspace
-from planner.errors import ConfigError, ScenarioError, ScenarioNotFound
-from planner.geometry import in_reach
-from planner.scenario import (
+from anatomap.pipeline.anatomy import crop_truth, evaluation_region, reach_bounds, resample_nearest
+from anatomap.pipeline.discovery import explicit_case
+from anatomap.pipeline.errors import InputError
+from anatomap.pipeline.provenance import PIPELINE_VERSION, file_record, scenario_id_for
+from anatomap.pipeline.surface import liver_mask, liver_surface
+from anatomap.pipeline.tumors import sample_points, tumor_components
+from anatomap.pipeline.validation import MAX_VOXELS, LoadedPair, check_image, load_pair
+from anatomap.pipeline.workspace import WorkspaceParams, anterior_workspace
+from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
+from anatomap.planner.geometry.cone import Cone
+from anatomap.planner.geometry.points import in_reach
+from anatomap.planner.scenario import (
     LABEL_TUMOR,
     LabelVolume,
     Scenario,
@@ -36,7 +36,6 @@ from planner.scenario import (
     save_scenario,
     scenario_dir,
 )
-from planner.sensor import Cone
 
 __all__ = ["IngestParams", "IngestResult", "build_scenario", "ingest_pair"]
 
@@ -57,7 +56,7 @@ class IngestParams:
     workspace_vertices : int
         Target workspace size (paper: 3600).
     min_anterior_cos, cliff_factor : float
-        See :class:`pipeline.workspace.WorkspaceParams`.
+        See :class:`anatomap.pipeline.workspace.WorkspaceParams`.
     knn : int
         Normal plane-fit neighbourhood (paper: 10).
     points_per_tumor : int

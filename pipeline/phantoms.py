@@ -23,6 +23,8 @@ import nibabel as nib
 import numpy as np
 from numpy.typing import NDArray
 
+from anatomap.planner.storage import atomic_path
+
 __all__ = [
     "ORIENTATIONS",
     "Phantom",
@@ -268,12 +270,10 @@ def make_phantom(
 
 
 def _save(img: Any, path: Path) -> None:
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    try:
+    """``nib.save`` through :func:`anatomap.planner.storage.atomic_path` (the temporary
+    name keeps the ``.nii`` / ``.nii.gz`` suffix nibabel picks the format by)."""
+    with atomic_path(path) as tmp:
         nib.save(img, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def write_pair(

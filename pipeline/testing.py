@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pipeline.phantoms import Phantom, make_phantom
+from anatomap.pipeline.phantoms import Phantom, make_phantom
 
 __all__ = ["SMALL_SHAPE", "SMALL_SPACING_MM", "small_phantom"]
 

@@ -14,7 +14,7 @@ headers of both files have passed):
 6. the segmentation holds only the labels {0, 1, 2} and some liver (label ≥ 1);
 7. the volume's intensities are finite.
 
-Every failure raises :class:`~pipeline.errors.InputError` naming the file.
+Every failure raises :class:`~anatomap.pipeline.errors.InputError` naming the file.
 """
 
 from __future__ import annotations
@@ -29,9 +29,8 @@ from typing import Any
 
 import nibabel as nib
 import numpy as np
+from anatomap.pipeline.errors import InputError
 from numpy.typing import NDArray
-
-from pipeline.errors import InputError
 
 __all__ = ["LoadedPair", "check_image", "load_pair"]
 

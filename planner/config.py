@@ -1,7 +1,18 @@
-"""Episode configuration: sensor, map and planner parameters, validated on construction.
+"""Episode configuration: one schema for results.json, ``--set``, tuning and the REST API.
 
-Configuration travels as frozen dataclasses. :meth:`EpisodeConfig.from_dict` accepts the
-JSON form (as the CLI and the REST API send it) and rejects unknown keys, naming them.
+Configuration travels as frozen pydantic v2 models with strict types and bounds: a
+truthy string is not a bool, ``true`` is not a number, NaN and ±Infinity are refused,
+and every size that scales the work (hinges, lattice, iterations, depth) has a limit.
+:meth:`EpisodeConfig.from_dict` validates the JSON form (as the CLI and the REST API
+send it) and raises :class:`~anatomap.planner.errors.ConfigError` naming the field,
+e.g. ``map.hinges.0: Input should be less than or equal to 64``. The same models are the
+REST job model's ``config`` (so ``/openapi.json`` documents every field with its type,
+default and limits) and what results.json records.
+
+Sections: ``sensor``, ``map``, ``planner`` (the paper's method and what every method
+shares), ``stop``, and ``methods`` (one sub-section per planner with tunables of its
+own, e.g. ``methods.gain_rate.replan_mm``; planners read them from here, never from
+class attributes).
 
 Units: every length is in millimetres. The paper's λ = 70 is in centimetre units; its
 edge cost ``U = dist + λ / ∫EI`` has ``dist`` in cm and ``∫EI`` in EI·cm, so in mm both
@@ -10,17 +21,32 @@ terms scale by 10 and λ becomes 70 · 10 · 10 = 7000.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from planner.errors import ConfigError
-from planner.sensor import Cone
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator
 
-__all__ = ["METHODS", "EpisodeConfig", "MapConfig", "PlannerConfig", "StopConfig"]
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.geometry.cone import Cone
 
-#: Planner names accepted by ``--methods`` and the REST API.
+__all__ = [
+    "METHODS",
+    "BoustrophedonConfig",
+    "EpisodeConfig",
+    "GainHideableConfig",
+    "GainLookaheadConfig",
+    "GainRateConfig",
+    "MapConfig",
+    "MethodsConfig",
+    "OracleConfig",
+    "PlannerConfig",
+    "SensorConfig",
+    "StopConfig",
+    "format_validation_error",
+]
+
+#: Built-in planner names accepted by ``--methods`` and the REST API (third-party
+#: planners add theirs through the ``anatomap.planners`` entry-point group).
 METHODS = (
     "ours",
     "ours-noreplan",
@@ -35,171 +61,175 @@ METHODS = (
     "gain-hideable",
 )
 
-
-def _positive(name: str, value: float, *, allow_zero: bool = False) -> None:
-    ok = isinstance(value, int | float) and math.isfinite(value)
-    ok = ok and (value >= 0 if allow_zero else value > 0)
-    if not ok:
-        what = "a non-negative" if allow_zero else "a positive"
-        raise ConfigError(f"{name} must be {what} finite number, got {value!r}")
+#: Largest hinge count of the map (the paper's is 3468 = 17 × 17 × 12): the coupled
+#: update's sparse precision and CG scale with it.
+MAX_HINGES = 32_768
 
 
-@dataclass(frozen=True)
-class MapConfig:
-    """Bayesian Hilbert map settings.
+class _Section(BaseModel):
+    """Strict, frozen, closed: unknown keys, coercions and non-finite floats are errors.
 
-    Attributes
-    ----------
-    hinges : (int, int, int)
-        Hinge lattice shape over the anatomy box (paper: 3468 = 17 × 17 × 12).
-    length_scale_factor : float
-        RBF length scale ℓ as a multiple of the mean hinge spacing; the kernel is
-        ``exp(-‖x − h‖² / (2ℓ²))``.
-    truncate : float
-        Kernels are cut to zero beyond ``truncate · ℓ`` (sparse features).
-    prior_variance : float
-        Variance of the zero-mean Gaussian prior on every weight ("large variance").
-    update : "coupled" | "diagonal"
-        ``coupled``: full sparse precision, mean by preconditioned CG.
-        ``diagonal``: the published fast BHM update (each weight on its own).
-    em_iterations : int
-        Variational EM sweeps per update (Jaakkola–Jordan bound).
-    lattice_mm : float
-        Spacing of the observation/query lattice the sensor samples and EI is evaluated on.
-    cg_rtol : float
-        Relative residual at which the coupled update's conjugate gradients stop.
-    repeat_observations : bool
-        True (the paper): every sensing step's points go to the map, so a point seen by
-        k steps counts k times (as weight k). False: a point enters the map once, the
-        first time it is seen (a noiseless sensor teaches nothing new the second time);
-        then EI at observed points cannot decay by re-sensing, and the global-argmax
-        goal can oscillate between two vertices forever.
+    Constructed directly (``MapConfig(hinges=...)``) a section raises pydantic's
+    ``ValidationError`` (a ``ValueError``); :meth:`EpisodeConfig.from_dict` and
+    :meth:`EpisodeConfig.replace` turn it into :class:`ConfigError` naming the field.
     """
 
-    hinges: tuple[int, int, int] = (17, 17, 12)
-    length_scale_factor: float = 0.8
-    truncate: float = 2.0
-    prior_variance: float = 10.0
-    update: Literal["coupled", "diagonal"] = "coupled"
-    em_iterations: int = 2
-    lattice_mm: float = 4.0
-    cg_rtol: float = 1e-4
-    repeat_observations: bool = True
-
-    def __post_init__(self) -> None:
-        if len(self.hinges) != 3 or any(int(h) < 2 for h in self.hinges):
-            raise ConfigError(f"map.hinges must be three integers >= 2, got {self.hinges!r}")
-        object.__setattr__(self, "hinges", tuple(int(h) for h in self.hinges))
-        _positive("map.length_scale_factor", self.length_scale_factor)
-        _positive("map.truncate", self.truncate)
-        _positive("map.prior_variance", self.prior_variance)
-        _positive("map.lattice_mm", self.lattice_mm)
-        _positive("map.cg_rtol", self.cg_rtol)
-        if self.update not in ("coupled", "diagonal"):
-            raise ConfigError(f"map.update must be 'coupled' or 'diagonal', got {self.update!r}")
-        if not isinstance(self.em_iterations, int) or self.em_iterations < 1:
-            raise ConfigError(
-                f"map.em_iterations must be an integer >= 1, got {self.em_iterations!r}"
-            )
+    model_config = ConfigDict(
+        strict=True, extra="forbid", frozen=True, allow_inf_nan=False, validate_default=True
+    )
 
 
-@dataclass(frozen=True)
-class PlannerConfig:
-    """Path planning settings (paper values as defaults, lengths in mm).
-
-    Attributes
-    ----------
-    lam : float
-        λ of the edge cost ``U = dist + λ · U_EI`` (paper: 70 in cm units = 7000 in mm).
-    xi : float
-        Exploration parameter ξ of expected improvement (paper: 0.01).
-    replan_mm : float
-        Replanning threshold: path length executed before the map is updated and the
-        path replanned (paper: 6 cm).
-    step_mm : float
-        Sensing step along executed edges (≈2 mm).
-    ei_floor : float
-        Zero guard of ``U_EI = 1 / max(∫EI, ei_floor)`` (EI·mm).
-    """
-
-    lam: float = 7000.0
-    xi: float = 0.01
-    replan_mm: float = 60.0
-    step_mm: float = 2.0
-    ei_floor: float = 1e-6
-
-    def __post_init__(self) -> None:
-        _positive("planner.lam", self.lam, allow_zero=True)
-        _positive("planner.xi", self.xi, allow_zero=True)
-        _positive("planner.replan_mm", self.replan_mm)
-        _positive("planner.step_mm", self.step_mm)
-        _positive("planner.ei_floor", self.ei_floor)
+def _mm(default: float, lo: float, hi: float, doc: str, *, strict_lo: bool = True) -> Any:
+    bound = {"gt": lo} if strict_lo else {"ge": lo}
+    return Field(default, le=hi, description=doc, **bound)
 
 
-@dataclass(frozen=True)
-class StopConfig:
-    """When an episode ends.
+#: One axis of the hinge lattice.
+_HingeCount = Annotated[StrictInt, Field(ge=2, le=64)]
 
-    Attributes
-    ----------
-    rule : "oracle" | "map"
-        ``oracle``: stop when ``detection_target`` of the tumor points have been inside a
-        sensed cone (the paper's evaluation stop; needs ground truth).
-        ``map``: stop when the map says little is left to find (no ground truth).
-    detection_target : float
-        Fraction of (reachable) tumor points to detect (paper: 0.95).
-    max_length_mm : float
-        Length budget; an episode that exhausts it ends with ``reached = False``.
-    max_iterations : int
-        Planning-iteration budget.
-    map_residual : float
-        Rule ``map``: the expected tumor volume still unobserved on the query lattice,
-        ``Σ_{q unobserved} μ(q) · lattice_mm³``, as a fraction of its prior value (every
-        point unobserved at μ = ½), must be below this ...
-    map_cone : float
-        ... and so must the largest expected newly observed volume of a single cone,
-        ``max_V Σ_{q ∈ cone(V), unobserved} μ(q) · lattice_mm³``, as a fraction of the
-        prior value of a mean cone. Both must hold (set one to 1 to use only the other).
-        Defaults (4 %, 5 %) were chosen on synthetic layouts 10–11, outside the
-        benchmark's 0–9: they stop gain-rate runs at ≥ 99 % detection.
-    map_hideable : float
-        ... and so must the *hideable* volume: unobserved tissue that could still hold a
-        whole untouched tumor of radius ``min_tumor_radius_mm``
-        (:func:`planner.informed.hideable_points`), as a fraction of the query lattice.
-        Default 1 (off): the measure is recorded every iteration but does not stop.
-        Set it to 0 for the conservative rule "no pocket left that could hide a tumor".
-    min_tumor_radius_mm : float
-        Smallest tumor (all semi-axes at least this) the hideable measure looks for.
-        Default 4 mm, the synthetic generator's smallest semi-axis.
-    """
 
-    rule: Literal["oracle", "map"] = "oracle"
-    detection_target: float = 0.95
-    max_length_mm: float = 6000.0
-    max_iterations: int = 400
-    map_residual: float = 0.04
-    map_cone: float = 0.05
-    map_hideable: float = 1.0
-    min_tumor_radius_mm: float = 4.0
+class SensorConfig(_Section):
+    """The cone sensor (see :class:`~anatomap.planner.geometry.cone.Cone`): apex at the
+    probe, axis along the inward normal. Defaults resemble a laparoscopic ultrasound
+    probe's field of view (a 58 mm footprint at full depth)."""
 
-    def __post_init__(self) -> None:
-        if self.rule not in ("oracle", "map"):
-            raise ConfigError(f"stop.rule must be 'oracle' or 'map', got {self.rule!r}")
-        if not (0 < self.detection_target <= 1):
-            raise ConfigError(
-                f"stop.detection_target must be in (0, 1], got {self.detection_target!r}"
-            )
-        _positive("stop.max_length_mm", self.max_length_mm)
-        if not isinstance(self.max_iterations, int) or self.max_iterations < 1:
-            raise ConfigError(
-                f"stop.max_iterations must be an integer >= 1, got {self.max_iterations!r}"
-            )
-        _positive("stop.min_tumor_radius_mm", self.min_tumor_radius_mm)
-        for name in ("map_residual", "map_cone", "map_hideable"):
-            value = getattr(self, name)
-            ok = isinstance(value, int | float) and math.isfinite(value) and 0 <= value <= 1
-            if not ok:
-                raise ConfigError(f"stop.{name} must be a fraction in [0, 1], got {value!r}")
+    depth_mm: float = _mm(50.0, 0.0, 200.0, "Axial reach of the sensor from the apex (mm).")
+    half_angle_deg: float = Field(
+        30.0, gt=0.0, lt=90.0, description="Half of the opening angle (degrees)."
+    )
+
+    @property
+    def tan_half_angle(self) -> float:
+        return math.tan(math.radians(self.half_angle_deg))
+
+    def cone(self) -> Cone:
+        """The sensor geometry these settings describe."""
+        return Cone(depth_mm=self.depth_mm, half_angle_deg=self.half_angle_deg)
+
+
+class MapConfig(_Section):
+    """Bayesian Hilbert map settings."""
+
+    hinges: Annotated[tuple[_HingeCount, _HingeCount, _HingeCount], Field(strict=False)] = Field(
+        (17, 17, 12),
+        description="Hinge lattice shape over the anatomy box (paper: 3468 = 17 × 17 × 12); "
+        f"each axis 2..64, at most {MAX_HINGES} hinges in all.",
+    )
+    length_scale_factor: float = Field(
+        0.8,
+        gt=0.0,
+        le=10.0,
+        description="RBF length scale ℓ as a multiple of the mean hinge spacing; the kernel "
+        "is exp(-‖x − h‖² / (2ℓ²)).",
+    )
+    truncate: float = Field(
+        2.0, gt=0.0, le=5.0, description="Kernels are cut to zero beyond truncate · ℓ."
+    )
+    prior_variance: float = Field(
+        10.0, gt=0.0, le=1e6, description="Variance of the zero-mean Gaussian weight prior."
+    )
+    update: Literal["coupled", "diagonal"] = Field(
+        "coupled",
+        description="coupled: full sparse precision, mean by preconditioned CG; diagonal: "
+        "the published fast BHM update (each weight on its own).",
+    )
+    em_iterations: int = Field(
+        2, ge=1, le=20, description="Variational EM sweeps per update (Jaakkola–Jordan)."
+    )
+    lattice_mm: float = Field(
+        4.0,
+        ge=1.0,
+        le=50.0,
+        description="Spacing of the observation/query lattice the sensor samples and EI is "
+        "evaluated on (mm).",
+    )
+    cg_rtol: float = Field(
+        1e-4, gt=0.0, le=1.0, description="Relative residual at which CG stops (coupled)."
+    )
+    repeat_observations: bool = Field(
+        True,
+        description="True (the paper, default): every sensing step's points go to the map, "
+        "so a point seen by k steps counts k times (as weight k). False: a point enters the "
+        "map once, the first time it is seen; EI at observed points then cannot decay by "
+        "re-sensing and the global-argmax goal can oscillate.",
+    )
+
+    @field_validator("hinges")
+    @classmethod
+    def _hinge_total(cls, hinges: tuple[int, int, int]) -> tuple[int, int, int]:
+        n = math.prod(hinges)
+        if n > MAX_HINGES:
+            raise ValueError(f"{list(hinges)} make {n} hinges, more than {MAX_HINGES}")
+        return hinges
+
+
+class PlannerConfig(_Section):
+    """Path planning settings of the paper's method (paper values, lengths in mm); the
+    baselines share them. Planners beyond the paper have their own ``methods`` section."""
+
+    lam: float = Field(
+        7000.0,
+        ge=0.0,
+        le=1e12,
+        description="λ of the edge cost U = dist + λ · U_EI (paper: 70 in cm units = 7000 in mm).",
+    )
+    xi: float = Field(0.01, ge=0.0, le=1.0, description="Exploration parameter ξ of EI.")
+    replan_mm: float = _mm(
+        60.0,
+        0.0,
+        100_000.0,
+        "Replanning threshold: path length executed before the map is updated and the path "
+        "replanned (paper: 6 cm). Used by the paper's method, its replanning baselines and "
+        "the oracle; boustrophedon when its own replan_mm is null.",
+    )
+    step_mm: float = Field(
+        2.0, ge=0.1, le=50.0, description="Sensing step along executed edges (mm)."
+    )
+    ei_floor: float = Field(
+        1e-6, gt=0.0, le=1.0, description="Zero guard of U_EI = 1 / max(∫EI, ei_floor) (EI·mm)."
+    )
+
+
+class StopConfig(_Section):
+    """When an episode ends (see :mod:`anatomap.planner.stopping`)."""
+
+    rule: Literal["oracle", "map"] = Field(
+        "oracle",
+        description="oracle: stop when detection_target of the tumor points have been inside "
+        "a sensed cone (the paper's evaluation stop; needs ground truth). map: stop when the "
+        "map says little is left to find (no ground truth).",
+    )
+    detection_target: float = Field(
+        0.95, gt=0.0, le=1.0, description="Fraction of reachable tumor points to detect."
+    )
+    max_length_mm: float = _mm(
+        6000.0, 0.0, 100_000.0, "Length budget; an episode that exhausts it is not reached."
+    )
+    max_iterations: int = Field(400, ge=1, le=5000, description="Planning-iteration budget.")
+    map_residual: float = Field(
+        0.04,
+        ge=0.0,
+        le=1.0,
+        description="Rule map: expected tumor volume still unobserved, as a fraction of its "
+        "prior value, must be below this ...",
+    )
+    map_cone: float = Field(
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="... and so must the best single cone's expected new volume, as a fraction "
+        "of a mean cone's prior value (defaults chosen on synthetic layouts 10–11).",
+    )
+    map_hideable: float = Field(
+        1.0,
+        ge=0.0,
+        le=1.0,
+        description="... and so must the hideable volume (tissue that could hold a whole "
+        "untouched tumor of min_tumor_radius_mm) as a fraction of the lattice; 1 = off.",
+    )
+    min_tumor_radius_mm: float = _mm(
+        4.0, 0.0, 50.0, "Smallest tumor radius the hideable measure looks for (mm)."
+    )
 
     def map_says_done(self, residual: float, best_cone: float, hideable: float = 0.0) -> bool:
         """The ``map`` rule on its measures, each as a fraction of its prior value
@@ -211,57 +241,177 @@ class StopConfig:
         )
 
 
-@dataclass(frozen=True)
-class EpisodeConfig:
+class OracleConfig(_Section):
+    """``oracle``: greedy cover of the undetected tumor points by vertex cones."""
+
+    offset_mm: float = Field(
+        10.0,
+        ge=0.0,
+        le=1000.0,
+        description="c in newly covered points / (path length + c), so near-zero distances "
+        "do not dominate (mm).",
+    )
+
+
+class BoustrophedonConfig(_Section):
+    """``boustrophedon``: lawn-mower sweep of the workspace grid, no map in the loop."""
+
+    depth_fraction: float = Field(
+        0.6,
+        gt=0.0,
+        le=1.0,
+        description="Depth d = depth_fraction · sensor depth whose footprint sets the first "
+        "pass's line spacing 2 · r(d) · overlap.",
+    )
+    overlap: float = Field(0.9, gt=0.0, le=1.0, description="Line-spacing margin (< 1: overlap).")
+    replan_mm: float | None = Field(
+        None,
+        gt=0.0,
+        le=100_000.0,
+        description="Chunk length between map updates (mm); null: planner.replan_mm.",
+    )
+
+
+class GainRateConfig(_Section):
+    """``gain-rate``: goal by expected new tumor volume per unit distance."""
+
+    replan_mm: float = _mm(
+        30.0, 0.0, 100_000.0, "Map update and goal re-choice every replan_mm of path (mm)."
+    )
+    offset_mm: float = Field(
+        10.0, ge=0.0, le=1000.0, description="c in gain / (distance + c) (mm)."
+    )
+    candidates: int = Field(
+        24, ge=1, le=1000, description="Vertices re-scored by their whole path's gain."
+    )
+    base_rate: float = Field(
+        0.01,
+        gt=0.0,
+        lt=1.0,
+        description="Prior tumor fraction ρ of unexplored tissue (replaces the map's prior "
+        "odds 1:1).",
+    )
+    path_cost: Literal["shortest", "ei"] = Field(
+        "shortest", description="shortest surface path, or the paper's dist + λ U_EI."
+    )
+    weight: Literal["mass", "ei"] = Field(
+        "mass",
+        description="mass: calibrated occupancy of unsensed points; ei: their summed EI.",
+    )
+
+
+class GainLookaheadConfig(GainRateConfig):
+    """``gain-lookahead``: ``gain-rate`` with a two-goal lookahead."""
+
+    replan_mm: float = _mm(10.0, 0.0, 100_000.0, "Replanning distance (mm).")
+    first_k: int = Field(8, ge=1, le=100, description="First goals scored by their best pair.")
+    second_k: int = Field(8, ge=1, le=100, description="Second goals tried per first goal.")
+
+
+class GainHideableConfig(GainRateConfig):
+    """``gain-hideable``: ``gain-rate`` valuing only tissue that could hide a tumor."""
+
+    replan_mm: float = _mm(20.0, 0.0, 100_000.0, "Replanning distance (mm).")
+    evidence: float = Field(
+        2.0,
+        gt=0.0,
+        le=1000.0,
+        description="μ' > evidence · ρ counts as evidence of tumor (likelihood ratio ≳ 2).",
+    )
+
+
+class MethodsConfig(_Section):
+    """Tunables of the planners that have their own (section name = method name with
+    ``_`` for ``-``)."""
+
+    oracle: OracleConfig = Field(default_factory=OracleConfig)
+    boustrophedon: BoustrophedonConfig = Field(default_factory=BoustrophedonConfig)
+    gain_rate: GainRateConfig = Field(default_factory=GainRateConfig)
+    gain_lookahead: GainLookaheadConfig = Field(default_factory=GainLookaheadConfig)
+    gain_hideable: GainHideableConfig = Field(default_factory=GainHideableConfig)
+
+
+_SECTIONS = ("sensor", "map", "planner", "stop", "methods")
+
+
+class EpisodeConfig(_Section):
     """Everything that parameterises one episode besides the scenario, method and start."""
 
-    sensor: Cone = field(default_factory=Cone)
-    map: MapConfig = field(default_factory=MapConfig)
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
-    stop: StopConfig = field(default_factory=StopConfig)
+    sensor: SensorConfig = Field(default_factory=SensorConfig)
+    map: MapConfig = Field(default_factory=MapConfig)
+    planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    stop: StopConfig = Field(default_factory=StopConfig)
+    methods: MethodsConfig = Field(default_factory=MethodsConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The JSON form (tuples as lists), as results.json records it."""
+        return self.model_dump(mode="json")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> EpisodeConfig:
-        """Build from nested dicts; unknown sections or keys raise :class:`ConfigError`."""
-        data = dict(data or {})
-        sections: dict[str, type] = {
-            "sensor": Cone,
-            "map": MapConfig,
-            "planner": PlannerConfig,
-            "stop": StopConfig,
-        }
-        unknown = set(data) - set(sections)
-        if unknown:
-            raise ConfigError(
-                f"unknown config section(s) {sorted(unknown)}; expected {sorted(sections)}"
-            )
-        kwargs: dict[str, Any] = {}
-        for name, klass in sections.items():
-            values = data.get(name) or {}
-            if not isinstance(values, dict):
-                raise ConfigError(f"config section {name!r} must be an object")
-            allowed = {f.name for f in dataclasses.fields(klass)}
-            bad = set(values) - allowed
-            if bad:
-                raise ConfigError(
-                    f"unknown key(s) {sorted(bad)} in config section {name!r}; "
-                    f"allowed: {sorted(allowed)}"
-                )
-            if name == "map" and "hinges" in values:
-                values = {**values, "hinges": tuple(values["hinges"])}
-            try:
-                kwargs[name] = klass(**values)
-            except TypeError as exc:
-                raise ConfigError(f"config section {name!r}: {exc}") from exc
-        return cls(**kwargs)
+        """Validate the JSON form; any error raises :class:`ConfigError` naming the field."""
+        if data is not None and not isinstance(data, dict):
+            raise ConfigError(f"config must be an object, got {type(data).__name__}")
+        try:
+            return cls.model_validate(data or {})
+        except ValidationError as exc:
+            raise ConfigError(format_validation_error(exc)) from None
 
     def replace(self, **sections: Any) -> EpisodeConfig:
-        """Copy with some fields of some sections replaced: ``replace(planner={"lam": 0})``."""
-        kwargs: dict[str, Any] = {}
+        """Copy with some fields of some sections replaced, validated:
+        ``replace(planner={"lam": 0})``, ``replace(methods={"gain_rate": {"replan_mm": 20}})``."""
+        data = self.to_dict()
         for name, changes in sections.items():
-            current = getattr(self, name)
-            kwargs[name] = dataclasses.replace(current, **changes)
-        return dataclasses.replace(self, **kwargs)
+            if name not in _SECTIONS:
+                raise ConfigError(f"unknown config section {name!r}; expected {list(_SECTIONS)}")
+            data[name] = _merge(data[name], dict(changes))
+        return EpisodeConfig.from_dict(data)
+
+
+def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in changes.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def format_validation_error(exc: ValidationError) -> str:
+    """One line per error: ``section.field: message (got value)``; values that cannot be
+    shown safely (huge, non-finite, unprintable) are summarised by type."""
+    parts = []
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(x) for x in err["loc"]) or "config"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            allowed = _allowed_keys(err["loc"][:-1])
+            what = "config section" if len(err["loc"]) == 1 else "key"
+            msg = f"unknown {what}" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
+        elif err["type"] == "value_error":
+            msg = msg.removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}{_got(err.get('input'))}")
+    return "; ".join(parts)
+
+
+def _allowed_keys(loc: tuple[Any, ...]) -> list[str]:
+    model: Any = EpisodeConfig
+    for part in loc:
+        field = model.model_fields.get(part) if isinstance(part, str) else None
+        ann = getattr(field, "annotation", None)
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return []
+        model = ann
+    return list(model.model_fields)
+
+
+def _got(value: Any) -> str:
+    if isinstance(value, dict | list | tuple) or value is None:
+        return ""
+    if isinstance(value, float) and not math.isfinite(value):
+        return f" (got {value})"
+    text = repr(value)
+    if len(text) > 60:
+        return f" (got a {type(value).__name__} of {len(text)} characters)"
+    return f" (got {text.encode('ascii', 'backslashreplace').decode()})"

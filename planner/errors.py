@@ -1,7 +1,7 @@
 """The project's own exception types.
 
 Every error a user can cause derives from :class:`AnatomapError`; the service maps these
-to HTTP status codes in one place (``service.errors``).
+to HTTP status codes in one place (``anatomap.service.errors``).
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-from planner.errors import ConfigError
+from anatomap.planner.errors import ConfigError
 
 __all__ = ["Graph", "NoPath", "astar", "dijkstra", "path_cost", "straight_line"]
 

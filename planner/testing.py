@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from planner.config import EpisodeConfig, MapConfig
-from planner.scenario import Scenario
-from planner.synthetic import SyntheticSpec, make_synthetic
+from anatomap.planner.config import EpisodeConfig, MapConfig
+from anatomap.planner.scenario import Scenario
+from anatomap.planner.scenario.synthetic import SyntheticSpec, make_synthetic
 
 __all__ = ["TINY_SPEC", "tiny_config", "tiny_scenario"]
 

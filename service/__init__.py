@@ -3,8 +3,8 @@
 This package is the composition root: it imports ``planner`` and ``pipeline``.
 
 Run it with ``anatomap serve [--host 127.0.0.1] [--port 8000] [--data DIR]``; settings
-come from ``ANATOMAP_*`` environment variables (:class:`service.settings.Settings`) and are
-built in :func:`service.app.create_app`, never at import time.
+come from ``ANATOMAP_*`` environment variables (:class:`anatomap.service.settings.Settings`) and are
+built in :func:`anatomap.service.app.create_app`, never at import time.
 
 How a job travels
 -----------------
@@ -12,7 +12,7 @@ How a job travels
    (404 / 422 / 429), appends ``queued`` to ``<data>/jobs/<id>/events.jsonl`` (fsync'd)
    and commits the row to SQLite (WAL, ``synchronous=FULL``); only then the 202.
 2. The dispatcher (one asyncio task) claims queued jobs, at most ``workers`` at a time,
-   appends ``running`` and submits :func:`service.worker.run_job` to a process pool
+   appends ``running`` and submits :func:`anatomap.service.worker.run_job` to a process pool
    (spawned workers that die with the server) or to a Dask cluster
    (``ANATOMAP_SCHEDULER``; the data folder must be shared with the Dask workers).
 3. The worker runs the episode; after each iteration it appends an ``iteration`` event
@@ -22,7 +22,7 @@ How a job travels
    then records it in SQLite. ``GET /jobs/{id}/events`` tails the event log (ids are line
    numbers, so ``Last-Event-ID`` resumes and finished jobs replay).
 
-Durability: on start-up :func:`service.dispatcher.recover` repairs torn event-log lines and
+Durability: on start-up :func:`anatomap.service.dispatcher.recover` repairs torn event-log lines and
 settles every job the database still calls ``running``: its log's terminal event wins; else
 it is re-queued (up to ``ANATOMAP_MAX_ATTEMPTS`` runs) or failed with the reason. A graceful
 shutdown (SIGTERM) re-queues running jobs without spending an attempt.

@@ -11,17 +11,16 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+from anatomap.service.deps import require_token
+from anatomap.service.dispatcher import Dispatcher
+from anatomap.service.errors import install_error_handlers
+from anatomap.service.jobstore import JobStore
+from anatomap.service.routers import health, jobs, scenarios
+from anatomap.service.settings import Settings
+from anatomap.service.timing import ServerTiming
 from fastapi import Depends, FastAPI
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse
-
-from service.deps import require_token
-from service.dispatcher import Dispatcher
-from service.errors import install_error_handlers
-from service.jobstore import JobStore
-from service.routers import health, jobs, scenarios
-from service.settings import Settings
-from service.timing import ServerTiming
 
 __all__ = ["create_app"]
 

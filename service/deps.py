@@ -1,6 +1,6 @@
 """Dependencies the routes declare by type (``SettingsDep``, ``JobStoreDep``, ...).
 
-The objects live on ``app.state``, put there by :func:`service.app.create_app`; nothing
+The objects live on ``app.state``, put there by :func:`anatomap.service.app.create_app`; nothing
 is built at import time.
 """
 
@@ -9,13 +9,12 @@ from __future__ import annotations
 import hmac
 from typing import Annotated
 
+from anatomap.service.dispatcher import Dispatcher
+from anatomap.service.errors import Unauthorized
+from anatomap.service.jobstore import JobStore
+from anatomap.service.settings import Settings
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-
-from service.dispatcher import Dispatcher
-from service.errors import Unauthorized
-from service.jobstore import JobStore
-from service.settings import Settings
 
 __all__ = ["DispatcherDep", "JobStoreDep", "SettingsDep", "require_token"]
 

@@ -2,7 +2,7 @@
 
 It runs as one asyncio task in the server. Every blocking step (SQLite, fsync'd event
 appends) goes through :func:`asyncio.to_thread`; the jobs themselves run in worker
-processes (:func:`service.worker.run_job`) on a ``concurrent.futures.Executor``: a local
+processes (:func:`anatomap.service.worker.run_job`) on a ``concurrent.futures.Executor``: a local
 ``ProcessPoolExecutor`` (spawned processes, ``settings.workers`` of them) or, when
 ``settings.scheduler`` is set, a Dask cluster's executor. At most ``settings.workers``
 jobs are in flight either way.
@@ -25,11 +25,11 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from service.eventlog import append_event, is_terminal, read_events, repair
-from service.jobfiles import JOB_ID_PATTERN, JobFiles
-from service.jobstore import Job, JobStore
-from service.settings import Settings
-from service.worker import init_worker, run_job, warm
+from anatomap.service.eventlog import append_event, is_terminal, read_events, repair
+from anatomap.service.jobfiles import JOB_ID_PATTERN, JobFiles
+from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.settings import Settings
+from anatomap.service.worker import init_worker, run_job, warm
 
 __all__ = ["Dispatcher", "recover"]
 

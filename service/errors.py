@@ -9,16 +9,29 @@ error                                  status
 ``QueueFull``                          429
 ``Unauthorized``                       401
 any other ``AnatomapError``            422
+``RequestValidationError``             422
 =====================================  ======
+
+Every body is :class:`~anatomap.service.models.ErrorBody`: ``{"detail": "...", "error":
+"ClassName"}``, and for request validation errors also ``errors`` (one entry per field:
+``loc``, ``field`` such as ``map.hinges.0``, ``type``, ``msg``). ``detail`` reads like the
+CLI's config errors: ``map.hinges.0: Input should be less than or equal to 64 (got 500)``.
+Whatever the client sent (NaN, ±Infinity, lone surrogates, megabyte strings or keys) is
+never echoed raw: short scalars are shown escaped, everything else is summarised.
 """
 
 from __future__ import annotations
 
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+import math
+from typing import Any
 
-from planner.errors import AnatomapError, ScenarioNotFound
-from service.jobstore import QueueFull
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+
+from anatomap.planner.errors import AnatomapError, ScenarioNotFound
+from anatomap.service.jobstore import QueueFull
 
 __all__ = [
     "JobConflict",
@@ -27,8 +40,16 @@ __all__ = [
     "UploadError",
     "UploadTooLarge",
     "install_error_handlers",
+    "safe_text",
     "status_for",
+    "validation_body",
 ]
+
+#: Longest ``detail`` sent; errors beyond the first few are counted, not listed.
+_MAX_DETAIL = 4000
+_MAX_LISTED = 10
+_MAX_ERRORS = 50
+_MAX_KEY = 40
 
 
 class JobNotFound(AnatomapError, LookupError):
@@ -68,6 +89,12 @@ def status_for(exc: AnatomapError) -> int:
     return 422
 
 
+def safe_text(text: str, limit: int = _MAX_DETAIL) -> str:
+    """``text`` as valid UTF-8 (lone surrogates escaped as ``\\udxxx``), cut to ``limit``."""
+    text = text.encode("utf-8", "backslashreplace").decode("utf-8")
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 async def _handle(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, AnatomapError)
     status = status_for(exc)
@@ -75,9 +102,98 @@ async def _handle(request: Request, exc: Exception) -> JSONResponse:
     if status == 429:
         headers = {"Retry-After": "1"}
     return JSONResponse(
-        {"detail": str(exc), "error": type(exc).__name__}, status_code=status, headers=headers
+        {"detail": safe_text(str(exc)), "error": type(exc).__name__},
+        status_code=status,
+        headers=headers,
     )
+
+
+def _loc_part(part: Any) -> str | int:
+    if isinstance(part, int) and not isinstance(part, bool):
+        return part
+    return safe_text(str(part), _MAX_KEY)
+
+
+def _field(loc: list[str | int]) -> str:
+    """``map.hinges.0`` for a body field, ``query.limit`` for a parameter."""
+    parts = loc[1:] if loc[:1] == ["body"] and len(loc) > 1 else loc
+    return ".".join(str(p) for p in parts) or "body"
+
+
+def _got(value: Any) -> str:
+    """A short, safe rendering of a scalar input; containers and long values summarised."""
+    if isinstance(value, dict | list | tuple) or value is None:
+        return ""
+    if isinstance(value, float) and not math.isfinite(value):
+        return f" (got {value})"
+    if not isinstance(value, str | int | float | bool):
+        return f" (got a {type(value).__name__})"
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        return f" (got a {type(value).__name__})"
+    if len(text) > 60:
+        return f" (got a {type(value).__name__} of {len(text)} characters)"
+    return f" (got {text.encode('ascii', 'backslashreplace').decode()})"
+
+
+def _allowed_keys(model: type[BaseModel] | None, path: list[str | int]) -> list[str]:
+    """The field names of the (nested) model at ``path`` of the request body."""
+    for part in path:
+        field = model.model_fields.get(part) if model and isinstance(part, str) else None
+        ann = getattr(field, "annotation", None)
+        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    return list(model.model_fields) if model is not None else []
+
+
+def _body_model(request: Request | None) -> type[BaseModel] | None:
+    route = request.scope.get("route") if request is not None else None
+    field = getattr(route, "body_field", None)
+    ann = getattr(getattr(field, "field_info", None), "annotation", None)
+    return ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+
+
+def validation_body(
+    errors: list[dict[str, Any]], body_model: type[BaseModel] | None = None
+) -> dict[str, Any]:
+    """The 422 body for FastAPI's request validation errors, safe for any input."""
+    entries, lines = [], []
+    for err in errors[:_MAX_ERRORS]:
+        loc = [_loc_part(p) for p in err.get("loc", ())]
+        kind = str(err.get("type", "value_error"))
+        msg = safe_text(str(err.get("msg", "invalid")), 300)
+        got = _got(err.get("input"))
+        if kind == "json_invalid":
+            ctx = err.get("ctx") or {}
+            where = f" at position {loc[1]}" if len(loc) > 1 else ""
+            msg = f"not valid JSON: {safe_text(str(ctx.get('error', 'decode error')), 200)}{where}"
+            loc, got = ["body"], ""
+        elif kind == "extra_forbidden":
+            path = loc[1:-1] if loc[:1] == ["body"] else []
+            allowed = _allowed_keys(body_model, path) if body_model is not None else []
+            what = "field" if len(path) == 0 else "key"
+            msg = f"unknown {what}" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
+            got = ""
+        elif kind == "value_error":
+            msg = msg.removeprefix("Value error, ")
+        field = _field(loc)
+        entries.append({"loc": loc, "field": field, "type": kind, "msg": msg})
+        lines.append(f"{field}: {msg}{got}")
+    detail = "; ".join(lines[:_MAX_LISTED])
+    if len(errors) > _MAX_LISTED:
+        detail += f"; and {len(errors) - _MAX_LISTED} more errors"
+    return {
+        "detail": safe_text(detail),
+        "error": "RequestValidationError",
+        "errors": entries,
+    }
+
+
+async def _handle_validation(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse(validation_body(list(exc.errors()), _body_model(request)), 422)
 
 
 def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(AnatomapError, _handle)
+    app.add_exception_handler(RequestValidationError, _handle_validation)

@@ -1,7 +1,7 @@
 """Where a job keeps its files: ``<jobs_dir>/<job id>/``.
 
 ================  ============================================================
-``events.jsonl``  the durable event log (:mod:`service.eventlog`)
+``events.jsonl``  the durable event log (:mod:`anatomap.service.eventlog`)
 ``attempt``       the attempt number the server last dispatched; a worker whose
                   attempt is no longer current abandons the run
 ``cancel``        cancellation flag, polled by the worker between iterations
@@ -13,15 +13,13 @@
 
 from __future__ import annotations
 
-import json
-import os
 import re
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from service.eventlog import EVENTS
+from anatomap.planner.storage import atomic_write_json
+from anatomap.service.eventlog import EVENTS
 
 __all__ = ["JOB_ID_PATTERN", "JobFiles", "write_json_atomic"]
 
@@ -70,10 +68,6 @@ class JobFiles:
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to a temporary sibling, fsync, and rename over ``path``."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, separators=(",", ":"), default=str)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write compact JSON to ``path`` atomically and durably
+    (:func:`anatomap.planner.storage.atomic_write_json`); unknown types become ``str``."""
+    atomic_write_json(path, data, separators=(",", ":"), default=str)

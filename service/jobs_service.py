@@ -8,16 +8,16 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from planner.config import METHODS, EpisodeConfig
-from planner.errors import ConfigError, ScenarioError, ScenarioNotFound
-from planner.scenario import read_manifest, scenario_dir
-from service.dispatcher import Dispatcher
-from service.errors import JobConflict, JobNotFound
-from service.eventlog import append_event
-from service.jobfiles import JobFiles
-from service.jobstore import Job, JobStore
-from service.models import JobCreate, JobPublic, Progress
-from service.settings import Settings
+from anatomap.planner.config import METHODS, EpisodeConfig
+from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
+from anatomap.planner.scenario import read_manifest, scenario_dir
+from anatomap.service.dispatcher import Dispatcher
+from anatomap.service.errors import JobConflict, JobNotFound
+from anatomap.service.eventlog import append_event
+from anatomap.service.jobfiles import JobFiles
+from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.models import JobCreate, JobPublic, Progress
+from anatomap.service.settings import Settings
 
 __all__ = ["cancel", "enqueue", "get_job", "manifest_of", "public_job", "sense_params"]
 
@@ -45,12 +45,7 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
     manifest = manifest_of(settings, body.scenario_id)
     if body.method not in METHODS:
         raise ConfigError(f"method must be one of {list(METHODS)}, got {body.method!r}")
-    try:
-        config = EpisodeConfig.from_dict(body.config())
-    except ConfigError:
-        raise
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise ConfigError(f"invalid planner parameters: {exc}") from exc
+    config = body.config()  # validated by the schema already (422 naming the field)
     if config.stop.max_iterations > settings.max_iterations:
         raise ConfigError(
             f"stop.max_iterations must be at most {settings.max_iterations} on this server, "

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from planner.errors import AnatomapError
+from anatomap.planner.errors import AnatomapError
 
 __all__ = ["Job", "JobStore", "QueueFull"]
 

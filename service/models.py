@@ -6,10 +6,21 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from planner.config import METHODS
+from anatomap.planner.config import (
+    METHODS,
+    EpisodeConfig,
+    MapConfig,
+    MethodsConfig,
+    PlannerConfig,
+    SensorConfig,
+    StopConfig,
+)
 
 __all__ = [
+    "INVALID_INPUT",
     "SCENARIO_ID_PATTERN",
+    "ErrorBody",
+    "FieldError",
     "Health",
     "JobCreate",
     "JobList",
@@ -21,7 +32,6 @@ __all__ = [
 
 SCENARIO_ID_PATTERN = r"^[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}$"
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-Section = dict[str, Any]
 
 
 class _Model(BaseModel):
@@ -54,24 +64,54 @@ class ScenarioList(_Model):
 class JobCreate(_Model):
     """A sensing job: one episode of ``method`` on a stored scenario.
 
-    The four sections take the fields of the planner's ``EpisodeConfig`` (sensor:
-    ``depth_mm``, ``half_angle_deg``; map: ``hinges``, ``length_scale_factor``, ...;
-    planner: ``lam``, ``xi``, ``replan_mm``, ``step_mm``, ``ei_floor``; stop: ``rule``,
-    ``detection_target``, ``max_length_mm``, ``max_iterations``); unknown keys are 422.
-    Without ``start_vertex`` the start is drawn from ``seed``.
+    The sections ``sensor``, ``map``, ``planner``, ``stop`` and ``methods`` are the
+    planner's :class:`~anatomap.planner.config.EpisodeConfig` sections themselves (same
+    fields, defaults, bounds and strictness as ``--set`` and results.json): a string is
+    not a bool, ``true`` is not a number, NaN/Infinity and unknown keys are refused (422
+    naming the field, e.g. ``map.hinges.0``). Omitted fields take their defaults; the job
+    stores the full validated config. Without ``start_vertex`` the start is drawn from
+    ``seed``.
     """
 
     scenario_id: str = Field(pattern=SCENARIO_ID_PATTERN, examples=["synthetic-0"])
     method: str = Field("ours", json_schema_extra={"enum": list(METHODS)})
     start_vertex: int | None = Field(None, ge=0, le=10_000_000)
     seed: int = Field(0, ge=0, le=2**32 - 1)
-    sensor: Section = Field(default_factory=dict)
-    map: Section = Field(default_factory=dict)
-    planner: Section = Field(default_factory=dict)
-    stop: Section = Field(default_factory=dict)
+    sensor: SensorConfig = Field(default_factory=SensorConfig)
+    map: MapConfig = Field(default_factory=MapConfig)
+    planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    stop: StopConfig = Field(default_factory=StopConfig)
+    methods: MethodsConfig = Field(default_factory=MethodsConfig)
 
-    def config(self) -> dict[str, Any]:
-        return {"sensor": self.sensor, "map": self.map, "planner": self.planner, "stop": self.stop}
+    def config(self) -> EpisodeConfig:
+        """The episode config these sections make (already validated)."""
+        return EpisodeConfig(
+            sensor=self.sensor,
+            map=self.map,
+            planner=self.planner,
+            stop=self.stop,
+            methods=self.methods,
+        )
+
+
+class FieldError(_Model):
+    """One invalid input: where (``loc`` as FastAPI gives it, ``field`` dotted without
+    the ``body``/``query``/``path`` prefix of the body), pydantic's error type and message."""
+
+    loc: list[str | int]
+    field: str
+    type: str
+    msg: str
+
+
+class ErrorBody(_Model):
+    """An error response: a one-line ``detail`` naming the field(s), the error class, and
+    for request validation errors (422) one entry per invalid field. Input values are
+    never echoed raw: ``detail`` shows short scalars escaped, and summarises the rest."""
+
+    detail: str
+    error: str
+    errors: list[FieldError] | None = None
 
 
 class Progress(_Model):
@@ -100,3 +140,10 @@ class JobPublic(_Model):
 
 class JobList(_Model):
     jobs: list[JobPublic]
+
+
+#: The 422 of every route with parameters or a body (FastAPI's default documents its own
+#: error list; the service answers with :class:`ErrorBody`, see ``service/errors.py``).
+INVALID_INPUT: dict[int | str, dict[str, Any]] = {
+    422: {"model": ErrorBody, "description": "invalid input; ``detail`` names the field(s)"}
+}

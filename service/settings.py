@@ -1,6 +1,6 @@
 """Service settings, read from the environment (prefix ``ANATOMAP_``) by the app factory.
 
-Nothing here runs at import time: :func:`service.app.create_app` builds a
+Nothing here runs at import time: :func:`anatomap.service.app.create_app` builds a
 :class:`Settings` (or takes one) and injects it into the routes as a dependency.
 """
 

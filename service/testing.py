@@ -1,7 +1,7 @@
 """A real anatomap server in a subprocess on 127.0.0.1, and small SSE / job helpers.
 
 Used by the service tests and ``benchmarks/load_benchmark.py``. The server is started
-exactly as ``anatomap serve`` runs it (``python -m service.commands.serve``), with its
+exactly as ``anatomap serve`` runs it (``python -m anatomap.cli.commands.serve``), with its
 own session so that teardown can reap its worker processes.
 """
 
@@ -20,8 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-
-from planner.scenario import save_scenario
+from anatomap.planner.scenario import save_scenario
 
 TINY_CONFIG: dict[str, Any] = {"map": {"hinges": [9, 9, 6], "lattice_mm": 4.0}}
 REPO = Path(__file__).resolve().parents[1]
@@ -35,7 +34,7 @@ def free_port() -> int:
 
 def seed_store(data_dir: Path, *seeds: int) -> list[str]:
     """Save tiny scenarios into ``data_dir/scenarios``; returns their ids."""
-    from planner.testing import tiny_scenario
+    from anatomap.planner.testing import tiny_scenario
 
     ids = []
     for seed in seeds or (0,):
@@ -46,7 +45,7 @@ def seed_store(data_dir: Path, *seeds: int) -> list[str]:
 
 
 class Server:
-    """``python -m service.commands.serve`` on a free port with ``data_dir``."""
+    """``python -m anatomap.cli.commands.serve`` on a free port with ``data_dir``."""
 
     def __init__(self, data_dir: Path, **env: str) -> None:
         self.data_dir = data_dir
@@ -69,7 +68,7 @@ class Server:
             [
                 sys.executable,
                 "-m",
-                "service.commands.serve",
+                "anatomap.cli.commands.serve",
                 "--host",
                 "127.0.0.1",
                 "--port",

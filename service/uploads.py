@@ -2,7 +2,7 @@
 
 The request body is parsed as it arrives (``python_multipart.MultipartParser``) and each
 file part is written to its own file in chunks; the body is never held in memory. A body
-over the limit is refused with :class:`~service.errors.UploadTooLarge` (413): at once
+over the limit is refused with :class:`~anatomap.service.errors.UploadTooLarge` (413): at once
 when ``Content-Length`` says so, otherwise as soon as the running count passes it.
 """
 
@@ -15,11 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from anatomap.service.errors import UploadError, UploadTooLarge
 from fastapi import Request
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
-
-from service.errors import UploadError, UploadTooLarge
 
 __all__ = ["FILE_FIELDS", "UploadedPair", "receive_pair"]
 

@@ -16,12 +16,12 @@ import shutil
 import signal
 import sys
 import traceback
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-from service.eventlog import append_event
-from service.jobfiles import JobFiles, write_json_atomic
+from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
+from anatomap.service.eventlog import append_event
+from anatomap.service.jobfiles import JobFiles, write_json_atomic
 
 __all__ = ["init_worker", "run_job", "warm"]
 
@@ -49,7 +49,11 @@ def warm() -> int:
     """Import what a job needs, so the first job does not pay for it (returns the pid)."""
     import importlib
 
-    for module in ("planner.episode", "planner.scenario", "service.mcaplog"):
+    for module in (
+        "anatomap.planner.episode",
+        "anatomap.planner.scenario",
+        "anatomap.service.mcaplog",
+    ):
         importlib.import_module(module)
     return os.getpid()
 
@@ -76,7 +80,7 @@ def run_job(spec: dict[str, Any]) -> Outcome:
     except _Stop as stop:
         return {"state": stop.state, "error": _stop_reason(stop.state), "summary": None}
     except Exception as exc:
-        from planner.errors import AnatomapError
+        from anatomap.planner.errors import AnatomapError
 
         if isinstance(exc, AnatomapError):
             return _failed(_hide_paths(str(exc), spec))
@@ -118,10 +122,10 @@ def _checker(files: JobFiles, attempt: int) -> Any:
 
 
 def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
-    from planner.config import EpisodeConfig
-    from planner.episode import EpisodeCancelled, run_episode
-    from planner.scenario import scenario_dir
-    from service.mcaplog import McapLog
+    from anatomap.planner.config import EpisodeConfig
+    from anatomap.planner.episode import EpisodeCancelled, run_episode
+    from anatomap.planner.scenario import scenario_dir
+    from anatomap.service.mcaplog import McapLog
 
     params = spec["params"]
     attempt = int(spec["attempt"])
@@ -179,23 +183,17 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
     return {"state": "succeeded", "error": None, "summary": summarize(data)}
 
 
-_SCENARIOS: OrderedDict[tuple[str, str], Any] = OrderedDict()
+# (scenario directory, content hash) -> Scenario, least recently used evicted first.
+_SCENARIOS: BoundedCache[tuple[str, str], Any] = BoundedCache(SCENARIO_CACHE_SIZE)
 
 
 def _load(directory: Path) -> Any:
     """Load a scenario, reusing this process's copy while its content hash is unchanged
     (the planner caches sensing geometry per scenario object, so repeats are fast)."""
-    from planner.scenario import load_scenario, read_manifest
+    from anatomap.planner.scenario import load_scenario, read_manifest
 
     key = (str(directory), str(read_manifest(directory).get("content_sha256")))
-    if key in _SCENARIOS:
-        _SCENARIOS.move_to_end(key)
-        return _SCENARIOS[key]
-    scenario = load_scenario(directory)
-    _SCENARIOS[key] = scenario
-    while len(_SCENARIOS) > 3:
-        _SCENARIOS.popitem(last=False)
-    return scenario
+    return _SCENARIOS.get_or_create(key, lambda: load_scenario(directory))
 
 
 def summarize(result: dict[str, Any]) -> dict[str, Any]:
@@ -219,7 +217,7 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_ingest(spec: dict[str, Any], files: JobFiles) -> Outcome:
-    from pipeline.ingest import ingest_pair
+    from anatomap.pipeline.ingest import ingest_pair
 
     params = spec["params"]
     upload_dir = Path(params["upload_dir"])

@@ -6,8 +6,8 @@ from importlib.metadata import PackageNotFoundError, version
 
 from fastapi import APIRouter
 
-from service.deps import DispatcherDep, JobStoreDep, SettingsDep
-from service.models import Health
+from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
+from anatomap.service.models import Health
 
 router = APIRouter(tags=["health"])
 

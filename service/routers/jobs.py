@@ -8,15 +8,15 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from fastapi.responses import FileResponse, StreamingResponse
 
-from service.deps import DispatcherDep, JobStoreDep, SettingsDep
-from service.errors import JobConflict, JobNotFound
-from service.jobfiles import JOB_ID_PATTERN, JobFiles
-from service.jobs_service import cancel, enqueue, get_job, public_job, sense_params
-from service.jobstore import Job, JobStore
-from service.models import JobCreate, JobList, JobPublic
-from service.streams import mcap_tail, sse_events
+from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
+from anatomap.service.errors import JobConflict, JobNotFound
+from anatomap.service.jobfiles import JOB_ID_PATTERN, JobFiles
+from anatomap.service.jobs_service import cancel, enqueue, get_job, public_job, sense_params
+from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.models import INVALID_INPUT, JobCreate, JobList, JobPublic
+from anatomap.service.streams import mcap_tail, sse_events
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID_INPUT)
 
 JobId = Annotated[str, Path(pattern=JOB_ID_PATTERN, description="32 hex digits")]
 

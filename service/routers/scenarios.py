@@ -9,16 +9,22 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path, Request
 from fastapi.responses import FileResponse
 
-from planner.errors import AnatomapError, ScenarioNotFound
-from planner.scenario import list_scenarios, scenario_dir, validate_scenario_id
-from service.deps import DispatcherDep, JobStoreDep, SettingsDep
-from service.errors import UploadError
-from service.jobs_service import enqueue, manifest_of, public_job
-from service.jobstore import JobStore
-from service.models import SCENARIO_ID_PATTERN, JobPublic, ScenarioList, ScenarioPublic
-from service.uploads import UploadedPair, receive_pair
+from anatomap.planner.errors import AnatomapError, ScenarioNotFound
+from anatomap.planner.scenario import list_scenarios, scenario_dir, validate_scenario_id
+from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
+from anatomap.service.errors import UploadError
+from anatomap.service.jobs_service import enqueue, manifest_of, public_job
+from anatomap.service.jobstore import JobStore
+from anatomap.service.models import (
+    INVALID_INPUT,
+    SCENARIO_ID_PATTERN,
+    JobPublic,
+    ScenarioList,
+    ScenarioPublic,
+)
+from anatomap.service.uploads import UploadedPair, receive_pair
 
-router = APIRouter(prefix="/scenarios", tags=["scenarios"])
+router = APIRouter(prefix="/scenarios", tags=["scenarios"], responses=INVALID_INPUT)
 
 ScenarioId = Annotated[str, Path(pattern=SCENARIO_ID_PATTERN, max_length=128)]
 
@@ -143,7 +149,7 @@ async def upload_scenario(
 
 def _check_headers(pair: UploadedPair) -> None:
     """The pipeline's cheap header checks; its message names the client's file."""
-    from pipeline.validation import check_image
+    from anatomap.pipeline.validation import check_image
 
     for name, path in pair.files.items():
         try:

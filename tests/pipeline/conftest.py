@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.phantoms import Phantom, write_pair
-from pipeline.testing import small_phantom
+from anatomap.pipeline.phantoms import Phantom, write_pair
+from anatomap.pipeline.testing import small_phantom
 
 
 @pytest.fixture(scope="session")
@@ -26,8 +26,8 @@ def pair_dir(tmp_path_factory: pytest.TempPathFactory, phantom: Phantom) -> Path
 @pytest.fixture(scope="session")
 def ingested(tmp_path_factory: pytest.TempPathFactory, pair_dir: Path):
     """(IngestResult, Scenario) of the session phantom, ingested once."""
-    from pipeline.ingest import ingest_pair
-    from planner.scenario import load_scenario
+    from anatomap.pipeline.ingest import ingest_pair
+    from anatomap.planner.scenario import load_scenario
 
     store = tmp_path_factory.mktemp("store")
     res = ingest_pair(pair_dir / "volume-5.nii", pair_dir / "segmentation-5.nii", store)

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.batch import REPORT_DIR, ingest_many
-from pipeline.discovery import discover
-from pipeline.phantoms import write_pair
-from pipeline.testing import small_phantom
+from anatomap.pipeline.batch import REPORT_DIR, ingest_many
+from anatomap.pipeline.discovery import discover
+from anatomap.pipeline.phantoms import write_pair
+from anatomap.pipeline.testing import small_phantom
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -53,7 +53,7 @@ def test_failures_reported_batch_continues(lits_dir: Path, tmp_path: Path) -> No
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "service.commands.ingest", *args]
+    return [sys.executable, "-m", "anatomap.cli.commands.ingest", *args]
 
 
 def test_resume_after_kill(lits_dir: Path, tmp_path: Path) -> None:
@@ -104,7 +104,7 @@ def test_resume_after_kill(lits_dir: Path, tmp_path: Path) -> None:
 
 
 def test_stale_temp_folders_swept(tmp_path: Path) -> None:
-    from pipeline.batch import sweep_stale_temp
+    from anatomap.pipeline.batch import sweep_stale_temp
 
     old, fresh = tmp_path / ".tmp-lits-0-abc", tmp_path / ".tmp-lits-1-def"
     old.mkdir()
@@ -115,7 +115,7 @@ def test_stale_temp_folders_swept(tmp_path: Path) -> None:
 
 
 def test_exit_status_nonzero_on_failure(lits_dir: Path, tmp_path: Path) -> None:
-    from service.commands.ingest import main
+    from anatomap.cli.commands.ingest import main
 
     pair = f"{lits_dir / 'volume-9.nii'}:{lits_dir / 'segmentation-9.nii'}"
     assert main([pair, "--store", str(tmp_path / "s"), "--no-progress"]) == 1
@@ -125,7 +125,7 @@ def test_dask_local_cluster(lits_dir: Path, tmp_path: Path) -> None:
     """The ``--scheduler ADDR`` path: a real scheduler on loopback TCP, one worker."""
     from distributed import LocalCluster
 
-    from service.commands.ingest import main
+    from anatomap.cli.commands.ingest import main
 
     src = tmp_path / "in"
     src.mkdir()

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from service.commands import ingest as ingest_cmd
-from service.commands import phantoms, scenarios
+from anatomap.cli.commands import ingest as ingest_cmd
+from anatomap.cli.commands import phantoms, scenarios
 
 
 def test_phantoms_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from service.commands.demo import main
+from anatomap.cli.commands.demo import main
 
 
 def test_demo_small_completes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

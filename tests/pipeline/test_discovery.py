@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.discovery import discover, discover_lits, discover_msd
-from pipeline.errors import InputError
+from anatomap.pipeline.discovery import discover, discover_lits, discover_msd
+from anatomap.pipeline.errors import InputError
 
 
 def _touch(path: Path) -> Path:

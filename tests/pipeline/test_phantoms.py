@@ -7,8 +7,8 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 
-from pipeline.phantoms import ORIENTATIONS, make_phantom, write_phantoms
-from pipeline.provenance import sha256_file
+from anatomap.pipeline.phantoms import ORIENTATIONS, make_phantom, write_phantoms
+from anatomap.pipeline.provenance import sha256_file
 
 
 def test_write_phantoms_lits_format(tmp_path: Path) -> None:

@@ -8,11 +8,11 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from pipeline.ingest import IngestParams, ingest_pair
-from pipeline.phantoms import write_pair
-from pipeline.testing import small_phantom
-from planner.scenario import LABEL_TUMOR, Scenario, load_scenario
-from planner.sensor import Cone
+from anatomap.pipeline.ingest import IngestParams, ingest_pair
+from anatomap.pipeline.phantoms import write_pair
+from anatomap.pipeline.testing import small_phantom
+from anatomap.planner.geometry.cone import Cone
+from anatomap.planner.scenario import LABEL_TUMOR, Scenario, load_scenario
 
 
 def test_workspace_grid(ingested: tuple) -> None:
@@ -78,7 +78,7 @@ def test_anatomy_region(ingested: tuple) -> None:
 
 
 def test_provenance(ingested: tuple, pair_dir: Path) -> None:
-    from pipeline.provenance import sha256_file
+    from anatomap.pipeline.provenance import sha256_file
 
     res, scn = ingested
     meta = scn.meta
@@ -128,7 +128,7 @@ def test_orientation_invariance(tmp_path: Path, ingested: tuple) -> None:
 
 def test_no_tumor_liver_is_valid_and_small_tumors_skipped(tmp_path: Path) -> None:
     """A liver whose only "tumor" is one voxel (5 mm³): recorded, skipped, still valid."""
-    from pipeline.phantoms import Phantom
+    from anatomap.pipeline.phantoms import Phantom
 
     p = small_phantom(seed=8, n_tumors=0)
     labels = p.labels.copy()

@@ -5,8 +5,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from pipeline.ingest import IngestParams, ingest_pair
-from planner.scenario import list_scenarios
+from anatomap.pipeline.ingest import IngestParams, ingest_pair
+from anatomap.planner.scenario import list_scenarios
 
 
 def _tree(store: Path) -> dict[str, tuple[int, int]]:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.phantoms import Phantom, phantom_affine
-from pipeline.surface import export_mesh, liver_mask, liver_surface
+from anatomap.pipeline.phantoms import Phantom, phantom_affine
+from anatomap.pipeline.surface import export_mesh, liver_mask, liver_surface
 
 
 def _check(surface, mask_volume_mm3: float) -> None:

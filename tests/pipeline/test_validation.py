@@ -13,10 +13,10 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.ingest import IngestParams, ingest_pair
-from pipeline.phantoms import Phantom
-from pipeline.validation import load_pair
+from anatomap.pipeline.errors import InputError
+from anatomap.pipeline.ingest import IngestParams, ingest_pair
+from anatomap.pipeline.phantoms import Phantom
+from anatomap.pipeline.validation import load_pair
 
 
 def _save(data: np.ndarray, affine: np.ndarray, path: Path, *, codes: int = 1) -> Path:
@@ -250,7 +250,7 @@ def test_gzip_pair_loads(phantom: Phantom, tmp_path: Path) -> None:
 
 
 def test_params_reject_unknown_keys() -> None:
-    from planner.errors import ConfigError
+    from anatomap.planner.errors import ConfigError
 
     with pytest.raises(ConfigError, match="bogus"):
         IngestParams.from_dict({"bogus": 1})

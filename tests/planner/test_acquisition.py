@@ -2,7 +2,11 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from planner.acquisition import ExpectedImprovement, expected_improvement, vertex_values
+from anatomap.planner.mapping.acquisition import (
+    ExpectedImprovement,
+    expected_improvement,
+    vertex_values,
+)
 
 
 def test_ei_closed_form_botorch_value():

@@ -7,22 +7,27 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from planner.config import EpisodeConfig, StopConfig
-from planner.coverage import Boustrophedon, sweep_lines, sweep_route, sweep_spacing_mm
-from planner.episode import _Episode, run_episode
-from planner.errors import ConfigError
-from planner.informed import (
+from anatomap.planner.config import EpisodeConfig, StopConfig
+from anatomap.planner.episode import Episode, run_episode
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.geometry.cone import Cone
+from anatomap.planner.mapping.information import (
     calibrate,
     expected_new_volume,
-    map_stop_measures,
     path_new_volume,
-    prior_stop_measures,
     unobserved_weights,
 )
-from planner.scenario import Workspace, grid_edges
-from planner.sensor import Cone
-from planner.testing import tiny_config, tiny_scenario
-from planner.world import World
+from anatomap.planner.planning import make_planner
+from anatomap.planner.planning.coverage import (
+    Boustrophedon,
+    sweep_lines,
+    sweep_route,
+    sweep_spacing_mm,
+)
+from anatomap.planner.scenario import Workspace, grid_edges
+from anatomap.planner.sensing.world import World
+from anatomap.planner.stopping import map_stop_measures, prior_stop_measures
+from anatomap.planner.testing import tiny_config, tiny_scenario
 
 # A hand-worked case: 4 lattice points, 2 cones; vertex 0 sees {0, 1}, vertex 1 sees
 # {1, 2, 3}; point 1 is already observed; a lattice point stands for 4³ = 64 mm³.
@@ -54,8 +59,8 @@ def test_calibration_swaps_the_prior_odds():
     "field, value", [("map_residual", -0.1), ("map_cone", float("nan")), ("map_cone", 2.0)]
 )
 def test_stop_thresholds_validated(field, value):
-    with pytest.raises(ConfigError, match=field):
-        StopConfig(**{field: value})
+    with pytest.raises(ConfigError, match=rf"stop\.{field}"):
+        EpisodeConfig.from_dict({"stop": {field: value}})
 
 
 def test_map_rule_stops_when_everything_is_sensed():
@@ -64,7 +69,7 @@ def test_map_rule_stops_when_everything_is_sensed():
     world = World(scn, cfg)
     vq = cfg.map.lattice_mm**3
     ref = prior_stop_measures(world.incidence, vq)
-    ep = _Episode(world, cfg, 0)
+    ep = Episode(world, cfg, make_planner("ours", cfg), 0)
     # Nothing sensed: both measures at their prior value, the rule says go on.
     resid, cone = map_stop_measures(world.incidence, ep.occ, ep.observed, vq)
     assert resid / ref[0] == pytest.approx(1.0) and cone / ref[1] >= 1.0  # best ≥ mean cone
@@ -155,11 +160,17 @@ def test_boustrophedon_chunks_follow_the_route():
     scn = tiny_scenario()
     cfg = EpisodeConfig.from_dict(tiny_config().to_dict())
     world = World(scn, cfg)
-    planner = Boustrophedon()
-    from planner.methods import PlanContext
+    planner = Boustrophedon(cfg)
+    from anatomap.planner.planning.base import PlanContext
 
+    q = len(world.query_points_mm)
     ctx = PlanContext(
-        world=world, config=cfg, g=np.zeros(world.graph.n), detected=np.zeros(0, bool)
+        geometry=world.geometry,
+        config=cfg,
+        g=np.zeros(world.graph.n),
+        occupancy=np.full(q, 0.5),
+        observed=np.zeros(q, bool),
+        ei=np.zeros(q),
     )
     current, walked = 3, [3]
     for _ in range(500):
@@ -178,15 +189,15 @@ def test_boustrophedon_chunks_follow_the_route():
 
 def _map_ctx(world, occupancy, observed):
     """A planner context on a hand-built world: map values only, no truth."""
-    from planner.methods import PlanContext
+    from anatomap.planner.planning.base import PlanContext
 
     return PlanContext(
-        world=world,
+        geometry=world,
         config=EpisodeConfig(),
         g=np.zeros(len(occupancy)),
-        detected=np.zeros(0, bool),
         occupancy=occupancy,
         observed=observed,
+        ei=np.zeros(len(occupancy)),
     )
 
 
@@ -196,7 +207,7 @@ def _fork_world():
     c (14.1 mm). Each vertex's cone sees exactly its own lattice point."""
     from types import SimpleNamespace
 
-    from planner.search import Graph
+    from anatomap.planner.search import Graph
 
     pos = np.array([[0, 0, 0], [-10, 0, 0], [10, 0, 0], [10, 10, 0]], dtype=float)
     edges = np.array([[0, 1], [0, 2], [2, 3], [0, 3]])
@@ -215,11 +226,14 @@ def _fork_world():
 
 
 def test_lookahead_prefers_the_goal_that_opens_a_second_one():
-    from planner.informed import GainLookahead, GainRate
+    from anatomap.planner.planning.informed import GainLookahead, GainRate
 
     ctx = _fork_world()
-    greedy, ahead = GainRate(), GainLookahead()
-    greedy.base_rate = ahead.base_rate = 0.5
+    # base_rate ½: the calibration is the identity, so the values are the occupancies.
+    cfg = EpisodeConfig().replace(
+        methods={"gain_rate": {"base_rate": 0.5}, "gain_lookahead": {"base_rate": 0.5}}
+    )
+    greedy, ahead = GainRate(cfg), GainLookahead(cfg)
     # One step (c = 10 mm): a = 0.5/20 = 0.025 beats b1 = 0.4/20 and b2 = 0.4/24.1.
     assert greedy.next_path(ctx, 0) == ([0, 1], 1)
     # Pairs: b1 then b2 = 0.8/30 = 0.0267 beats a alone (0.025) and a then b1
@@ -231,7 +245,7 @@ def test_lookahead_prefers_the_goal_that_opens_a_second_one():
 
 
 def test_lookahead_second_step_gain_equals_recomputation():
-    from planner.informed import _cone_union
+    from anatomap.planner.mapping.information import cone_union as _cone_union
 
     world = World(tiny_scenario(), tiny_config())
     rng = np.random.default_rng(0)
@@ -261,7 +275,7 @@ def _block_world(shape=(7, 7, 7), spacing=4.0):
 
 
 def test_hideable_points_hand_worked():
-    from planner.informed import hideable_points
+    from anatomap.planner.stopping import hideable_points
 
     world, ids = _block_world()
     q = ids.size
@@ -294,12 +308,13 @@ def test_hideable_threshold_in_the_map_rule():
     stop = StopConfig(rule="map", map_residual=1.0, map_cone=1.0, map_hideable=0.1)
     assert stop.map_says_done(0.5, 0.5, 0.05) and not stop.map_says_done(0.5, 0.5, 0.2)
     assert StopConfig(rule="map", map_residual=1.0, map_cone=1.0).map_says_done(0.5, 0.5, 0.9)
-    with pytest.raises(ConfigError, match="min_tumor_radius_mm"):
-        StopConfig(min_tumor_radius_mm=0.0)
+    with pytest.raises(ConfigError, match=r"stop\.min_tumor_radius_mm"):
+        EpisodeConfig().replace(stop={"min_tumor_radius_mm": 0.0})
 
 
 def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
-    from planner.informed import GainHideable, calibrate
+    from anatomap.planner.mapping.information import calibrate
+    from anatomap.planner.planning.informed import GainHideable
 
     world, ids = _block_world()
     q = ids.size
@@ -309,10 +324,10 @@ def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
     occ = np.full(q, 0.5)
     occ[ids[3, 0, 3]] = 0.99  # evidence in the thin gap (next to a found tumor)
     ctx = _map_ctx(world, occ, observed)
-    planner = GainHideable()
+    planner = GainHideable(EpisodeConfig())
     w = planner.weights(ctx)
     vq = 4.0**3
-    mu = calibrate(occ, planner.base_rate)
+    mu = calibrate(occ, planner.settings.base_rate)
     assert w[ids[3, 0, 3]] == pytest.approx(mu[ids[3, 0, 3]] * vq)  # evidence kept
     assert w[ids[0, 6, 3]] == 0.0  # thin gap, no evidence: nothing can hide there
     assert w[ids[3, 3, 5]] == pytest.approx(mu[ids[3, 3, 5]] * vq)  # inside the pocket
@@ -320,12 +335,12 @@ def test_gain_hideable_weights_skip_thin_gaps_but_keep_evidence():
 
 
 def test_gain_hideable_falls_back_when_nothing_can_hide():
-    from planner.informed import GainHideable, GainRate
+    from anatomap.planner.planning.informed import GainHideable, GainRate
 
     world, ids = _block_world()
     observed = np.ones(ids.size, bool)
     observed[ids[:, :, 3].ravel()] = False  # only a thin gap is left, no evidence
     ctx = _map_ctx(world, np.full(ids.size, 0.5), observed)
-    w = GainHideable().weights(ctx)
-    np.testing.assert_allclose(w, GainRate().weights(ctx))
+    w = GainHideable(EpisodeConfig()).weights(ctx)
+    np.testing.assert_allclose(w, GainRate(EpisodeConfig()).weights(ctx))
     assert (w[~observed] > 0).all()

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from planner.config import METHODS, EpisodeConfig
-from planner.episode import EpisodeCancelled, run_episode, start_vertex_for
-from planner.errors import ConfigError
-from planner.testing import tiny_config, tiny_scenario
+from anatomap.planner.config import METHODS, EpisodeConfig
+from anatomap.planner.episode import EpisodeCancelled, run_episode, start_vertex_for
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.testing import tiny_config, tiny_scenario
 
 
 @pytest.fixture(scope="module")

@@ -2,17 +2,17 @@ import json
 
 import pytest
 
-from planner.errors import ConfigError
-from planner.evaluation import (
+from anatomap.cli.entrypoint import main
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.evaluation import (
     StoredSource,
     compare_to_baseline,
     parse_methods,
     run_evaluation,
     trial_seed,
 )
-from planner.scenario import save_scenario
-from planner.testing import tiny_config, tiny_scenario
-from service.cli import main
+from anatomap.planner.scenario import save_scenario
+from anatomap.planner.testing import tiny_config, tiny_scenario
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +132,7 @@ def test_evaluate_command_with_gate(store, tmp_path, capsys):
 
 
 def test_results_do_not_depend_on_worker_count(store):
-    from planner.evaluation import make_executor
+    from anatomap.planner.evaluation import make_executor
 
     kw = {"config": tiny_config(), "progress": False, "figures": False}
     src = _sources(store)[:1]

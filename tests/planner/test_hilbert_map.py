@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from planner.config import MapConfig
-from planner.geometry import lattice_points
-from planner.hilbert_map import HilbertMap
-from planner.metrics import auprc
+from anatomap.planner.config import MapConfig
+from anatomap.planner.geometry.points import lattice_points
+from anatomap.planner.mapping.hilbert_map import HilbertMap
+from anatomap.planner.metrics import auprc
 
 
 def _sphere_scan(update: str):

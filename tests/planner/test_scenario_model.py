@@ -3,8 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from planner.errors import ScenarioError, ScenarioNotFound
-from planner.scenario import (
+from anatomap.planner.errors import ScenarioError, ScenarioNotFound
+from anatomap.planner.scenario import (
     content_hash,
     list_scenarios,
     load_scenario,
@@ -12,7 +12,7 @@ from planner.scenario import (
     save_scenario,
     validate_scenario_id,
 )
-from planner.testing import tiny_scenario
+from anatomap.planner.testing import tiny_scenario
 
 
 @pytest.fixture(scope="module")
@@ -44,12 +44,12 @@ def test_save_is_atomic_and_idempotent(scn, tmp_path):
 
 
 def test_failed_save_leaves_store_unchanged(scn, tmp_path, monkeypatch):
-    import planner.scenario as mod
+    import anatomap.planner.scenario.store as mod
 
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(mod.plyio, "write_ply", boom)
+    monkeypatch.setattr(mod, "_write_surface", boom)
     with pytest.raises(OSError):
         save_scenario(scn, tmp_path)
     assert list(tmp_path.iterdir()) == []

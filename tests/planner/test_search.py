@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from scipy.sparse import csgraph
 
-from planner.errors import ConfigError
-from planner.scenario import grid_edges
-from planner.search import Graph, NoPath, astar, dijkstra, path_cost, straight_line
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.scenario import grid_edges
+from anatomap.planner.search import Graph, NoPath, astar, dijkstra, path_cost, straight_line
 
 
 def _grid(n=12, seed=0):

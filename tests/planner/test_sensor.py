@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from planner.errors import ConfigError
-from planner.geometry import lattice_points
-from planner.sensor import Cone, LatticeIndex
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.geometry.cone import Cone, LatticeIndex
+from anatomap.planner.geometry.points import lattice_points
 
 
 def test_cone_containment_known_points():

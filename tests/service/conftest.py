@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from service.testing import Server, seed_store
+from anatomap.service.testing import Server, seed_store
 
 
 @pytest.fixture

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.testing import follow, submit
+from anatomap.service.testing import follow, submit
 
 distributed = pytest.importorskip("distributed")
 

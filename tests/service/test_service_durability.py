@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from service.testing import Server, follow, submit, wait_state
+from anatomap.service.testing import Server, follow, submit, wait_state
 
 LONG = {"stop": {"detection_target": 1.0, "max_iterations": 40, "max_length_mm": 100000.0}}
 
@@ -76,7 +76,7 @@ def test_kill9_while_running_then_restart(make_server, tmp_path) -> None:
 
 
 def follow_until_iteration(c, job_id):
-    from service.testing import sse
+    from anatomap.service.testing import sse
 
     for event in sse(c, f"/jobs/{job_id}/events"):
         if event["event"] == "iteration":

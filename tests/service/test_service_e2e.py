@@ -12,8 +12,8 @@ from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
-from service.mcaplog import TOPICS
-from service.testing import follow, sse, submit, wait_state
+from anatomap.service.mcaplog import TOPICS
+from anatomap.service.testing import follow, sse, submit, wait_state
 
 
 def test_job_end_to_end(make_server) -> None:

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from pipeline.phantoms import write_phantoms
-from service.testing import follow, submit, wait_state
+from anatomap.pipeline.phantoms import write_phantoms
+from anatomap.service.testing import follow, submit, wait_state
 
 
 def test_upload_ingest_then_sense(make_server, tmp_path) -> None:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.eventlog import EventTail, append_event, read_events, repair
-from service.jobstore import JobStore, QueueFull
-from service.mcaplog import quaternion_x_to
-from service.settings import Settings
+from anatomap.service.eventlog import EventTail, append_event, read_events, repair
+from anatomap.service.jobstore import JobStore, QueueFull
+from anatomap.service.mcaplog import quaternion_x_to
+from anatomap.service.settings import Settings
 
 
 def test_event_log_ignores_and_repairs_a_torn_line(tmp_path) -> None:
@@ -82,8 +82,8 @@ def test_concurrent_creates_share_commits_and_respect_the_limit(tmp_path) -> Non
 
 
 def test_recovery_removes_orphans_and_requeues(tmp_path) -> None:
-    from service.dispatcher import recover
-    from service.jobfiles import JobFiles
+    from anatomap.service.dispatcher import recover
+    from anatomap.service.jobfiles import JobFiles
 
     settings = Settings(data_dir=tmp_path, max_attempts=2)
     settings.ensure_dirs()

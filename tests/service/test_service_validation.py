@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.testing import TINY_CONFIG, Server, seed_store, submit
+from anatomap.service.testing import TINY_CONFIG, Server, seed_store, submit
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,472 @@
+"""The episode loop (Algorithm 1 of the paper): sense, update the map, plan, execute.
+
+1. The probe starts at a vertex (given, or drawn from ``seed``) and senses there.
+2. Each iteration: update the Bayesian Hilbert map with the lattice points sensed since
+   the last update (each with weight = times seen, or once ever under
+   ``map.repeat_observations = false``); evaluate EI on the query lattice and the vertex values
+   ``g``; the planner picks a goal and a path; the probe executes it, sensing every
+   ``step_mm`` along each edge and at each vertex, until ``replan_mm`` have been
+   travelled (or the path ends, for planners that do not replan).
+3. The episode stops when ``detection_target`` of the reachable tumor points have been
+   inside a sensed cone (checked at every sensing step, so the arc length is the one at
+   the crossing), or when the length or iteration budget runs out (``reached=False``).
+
+Everything is deterministic given the scenario, method, config, start vertex and seed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
+from anatomap.planner.metrics import auprc
+from anatomap.planner.planning import PlanContext, Planner, make_planner
+from anatomap.planner.planning.base import GroundTruth
+from anatomap.planner.scenario import Scenario
+from anatomap.planner.sensing.world import World, build_world
+from anatomap.planner.stopping import hideable_points, map_stop_measures, prior_stop_measures
+
+__all__ = [
+    "Episode",
+    "EpisodeCancelled",
+    "EpisodeResult",
+    "IterationRecord",
+    "IterationView",
+    "run_episode",
+    "start_vertex_for",
+]
+
+
+class EpisodeCancelled(Exception):
+    """Raised by :func:`run_episode` when ``should_cancel()`` returned True."""
+
+
+@dataclass
+class IterationRecord:
+    """One planning iteration. Lengths in mm, times in ms."""
+
+    iteration: int
+    arc_length_mm: float
+    detection_fraction: float
+    max_ei: float
+    goal_vertex: int
+    segment: list[int]
+    map_update_ms: float
+    ei_ms: float
+    vertex_values_ms: float
+    search_ms: float
+    sensing_ms: float
+    new_points: int
+    #: Expected tumor volume still unobserved on the lattice, Σ μ v_q (mm³; map stop rule).
+    residual_mm3: float = float("nan")
+    #: Largest expected newly observed tumor volume of one cone (mm³; map stop rule).
+    best_cone_mm3: float = float("nan")
+    #: Unobserved volume that could still hide a whole untouched tumor (mm³; see
+    #: :func:`anatomap.planner.stopping.hideable_points`).
+    hideable_mm3: float = float("nan")
+
+
+@dataclass
+class IterationView:
+    """What ``on_iteration`` callbacks see after each iteration (arrays are read-only views)."""
+
+    record: IterationRecord
+    query_points_mm: NDArray[np.float64]
+    occupancy: NDArray[np.float64]
+    ei: NDArray[np.float64]
+    probe_position_mm: NDArray[np.float64]
+    probe_normal: NDArray[np.float64]
+    path_positions_mm: NDArray[np.float64]
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one episode (JSON-able via :meth:`to_dict`)."""
+
+    scenario_id: str
+    method: str
+    start_vertex: int
+    seed: int
+    reached: bool
+    stop_reason: str
+    arc_length_mm: float
+    total_length_mm: float
+    iterations: int
+    detection_fraction: float
+    reachable_fraction: float
+    auprc: float
+    positive_rate: float
+    path: list[int]
+    path_positions_mm: list[list[float]]
+    detection_curve: list[list[float]]
+    timings: dict[str, float]
+    records: list[IterationRecord] = field(default_factory=list)
+    config: dict[str, Any] = field(default_factory=dict)
+    #: Final occupancy mean at the scenario's evaluation points (not serialised).
+    eval_occupancy: NDArray[np.float64] | None = field(default=None, repr=False)
+    #: Stop rule in force; under ``map`` the episode runs past the detection target.
+    stop_rule: str = "oracle"
+    #: Whether the detection target was crossed (``arc_length_mm`` is then its length).
+    crossed_target: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("eval_occupancy", None)
+        return d
+
+
+def start_vertex_for(scenario: Scenario, seed: int) -> int:
+    """The start vertex drawn uniformly from the workspace with ``seed``."""
+    rng = np.random.default_rng([int(seed), 0x57A27])
+    return int(rng.integers(scenario.workspace.n_vertices))
+
+
+class Episode:
+    """One running episode: the map, the planner and the sensed record, stepped by
+    :meth:`step` (the public stepping API; :func:`run_episode` and the figure snapshot
+    both drive it, so there is one loop).
+
+    Typical use::
+
+        ep = Episode(world, config, make_planner("ours", config), start)
+        ep.sense_start()
+        while not ep.done:
+            record = ep.step()
+        result = ep.result(method="ours", seed=0)
+
+    Finer steps (as :func:`~anatomap.planner.episode.snapshot.planning_snapshot` uses
+    them): :meth:`update_map` then :meth:`evaluate_ei` (the map's view now),
+    :meth:`context` (what a planner sees), :meth:`execute` (move and sense).
+    """
+
+    def __init__(self, world: World, config: EpisodeConfig, planner: Planner, start: int) -> None:
+        n = world.graph.n
+        if not 0 <= int(start) < n:
+            raise ConfigError(f"start_vertex {start} is not a workspace vertex (0..{n - 1})")
+        start = int(start)
+        self.world = world
+        self.config = config
+        self.planner = planner
+        self.start = start
+        self.map = world.new_map()
+        self.observed = np.zeros(len(world.query_points_mm), dtype=bool)
+        self.pending: list[NDArray[np.int64]] = []
+        self.detected = np.zeros(len(world.tumor_points_mm), dtype=bool)
+        self.current = start
+        self.length_mm = 0.0
+        self.path = [start]
+        self.positions = [world.positions_mm[start].copy()]
+        self.curve: list[list[float]] = []
+        self.crossed_at: float | None = None
+        self.g = np.zeros(world.graph.n)
+        self.ei = np.zeros(len(world.query_points_mm))
+        self.occ = np.full(len(world.query_points_mm), 0.5)
+        self.hideable: NDArray[np.bool_] | None = None
+        self.records: list[IterationRecord] = []
+        self.iteration = 0
+        #: Why the episode ended ("" while it runs): target, map, stuck, length_budget,
+        #: iteration_budget.
+        self.stop_reason = ""
+        self.timings = {
+            k: 0.0
+            for k in ("map_update_ms", "ei_ms", "vertex_values_ms", "search_ms", "sensing_ms")
+        }
+        self._t_start = time.perf_counter()
+        # Prior values of the map-stop measures (every lattice point unobserved at μ = ½).
+        self._stop_ref = prior_stop_measures(world.incidence, config.map.lattice_mm**3)
+        if getattr(planner, "uses_truth", False):
+            planner.bind_truth(self.ground_truth())  # type: ignore[attr-defined]
+
+    def sense_start(self) -> None:
+        """The first observation, at the start pose (Algorithm 1, line 7)."""
+        w = self.world
+        t0 = time.perf_counter()
+        self.sense(w.positions_mm[self.start][None], w.normals[self.start][None], np.zeros(1))
+        self.timings["sensing_ms"] += (time.perf_counter() - t0) * 1e3
+        if self.crossed_at is not None:
+            self.stop_reason = "target"
+
+    def ground_truth(self) -> GroundTruth:
+        """The truth channel for a planner that declares ``uses_truth`` (the oracle)."""
+        detected = self.detected.view()
+        detected.flags.writeable = False
+        w = self.world
+        return GroundTruth(w.tumor_incidence, w.tumor_reachable, detected)
+
+    @property
+    def done(self) -> bool:
+        return bool(self.stop_reason)
+
+    def context(self) -> PlanContext:
+        """What a planner sees now: the map's values and the probe's record, no truth."""
+        return PlanContext(
+            geometry=self.world.geometry,
+            config=self.config,
+            g=self.g,
+            occupancy=self.occ,
+            observed=self.observed,
+            ei=self.ei,
+            hideable=self.hideable,
+        )
+
+    @property
+    def detection(self) -> float:
+        n = self.world.n_reachable
+        return 1.0 if n == 0 else float(self.detected.sum()) / n
+
+    def target_met(self) -> bool:
+        return self.detection >= self.config.stop.detection_target - 1e-12
+
+    def sense(self, apexes: NDArray, axes: NDArray, arcs: NDArray) -> bool:
+        """Sense at poses (with cumulative arc length each); True if the target was met."""
+        undetected = np.flatnonzero(self.world.tumor_reachable & ~self.detected)
+        res = self.world.sense(apexes, axes, undetected)
+        seen = res.observed
+        if not self.config.map.repeat_observations:
+            seen = np.unique(seen)
+            seen = seen[~self.observed[seen]]
+        self.observed[seen] = True
+        self.pending.append(seen)
+        for arc, hits in zip(arcs, res.tumor_hits, strict=True):
+            if len(hits):
+                self.detected[hits] = True
+                self.curve.append([float(arc), self.detection])
+            if self.crossed_at is None and self.target_met():
+                self.crossed_at = float(arc)
+                if self.config.stop.rule == "oracle":
+                    return True
+        return False
+
+    def update_map(self) -> int:
+        """Feed the map what was sensed since the last update; returns the point count.
+
+        A lattice point seen by k sensing steps enters once with weight k (identical to
+        k copies of the observation, at the cost of one).
+        """
+        seen = np.concatenate(self.pending) if self.pending else np.zeros(0, np.int64)
+        self.pending = []
+        if not len(seen):
+            return 0
+        ids, counts = np.unique(seen, return_counts=True)
+        self.map.update(
+            self.world.phi[ids], self.world.query_labels[ids], weights=counts.astype(np.float64)
+        )
+        return int(counts.sum())
+
+    def evaluate_ei(self) -> tuple[float, float]:
+        t0 = time.perf_counter()
+        p, std = self.map.predict(self.world.phi, self.world.phi_sq)
+        self.occ = p
+        self.ei = expected_improvement(p, std, float(p.max()), self.config.planner.xi)
+        t1 = time.perf_counter()
+        self.g = vertex_values(self.world.incidence, self.ei)
+        t2 = time.perf_counter()
+        return (t1 - t0) * 1e3, (t2 - t1) * 1e3
+
+    def execute(self, path: list[int], budget_mm: float) -> tuple[list[int], bool]:
+        """Move along ``path`` sensing every step; stop after ``budget_mm`` (at a vertex),
+        at the path's end, or when the target is met. Returns (vertices reached, met)."""
+        w = self.world
+        step = self.config.planner.step_mm
+        travelled = 0.0
+        reached = [path[0]]
+        for u, v in itertools.pairwise(path):
+            a, b = w.positions_mm[u], w.positions_mm[v]
+            seg = float(np.linalg.norm(b - a))
+            n = max(1, int(np.ceil(seg / step - 1e-9)))
+            t = np.arange(1, n + 1) / n
+            apexes = a + t[:, None] * (b - a)
+            axes = (1 - t)[:, None] * w.normals[u] + t[:, None] * w.normals[v]
+            axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+            arcs = self.length_mm + t * seg
+            met = self.sense(apexes, axes, arcs)
+            if met:
+                k = int(np.searchsorted(arcs, self.crossed_at or arcs[-1]))
+                frac = t[min(k, n - 1)]
+                self.length_mm += frac * seg
+                self.positions.append(apexes[min(k, n - 1)].copy())
+                if frac >= 1.0 - 1e-12:
+                    reached.append(v)
+                    self.path.append(v)
+                    self.current = v
+                return reached, True
+            self.length_mm += seg
+            travelled += seg
+            reached.append(v)
+            self.path.append(v)
+            self.positions.append(b.copy())
+            self.current = v
+            if travelled >= budget_mm - 1e-9 or self.length_mm >= self.config.stop.max_length_mm:
+                break
+        return reached, False
+
+    def step(self) -> IterationRecord | None:
+        """One planning iteration: update the map, measure, plan, execute.
+
+        Returns the iteration's record, or None when the map stop rule ended the episode
+        before planning. Sets :attr:`stop_reason` when the episode is over.
+        """
+        if self.done:
+            raise RuntimeError(f"the episode is over ({self.stop_reason})")
+        world, config, stop = self.world, self.config, self.config.stop
+        self.iteration += 1
+        t0 = time.perf_counter()
+        n_new = self.update_map()
+        t_map = (time.perf_counter() - t0) * 1e3
+        t_ei, t_vv = self.evaluate_ei()
+        residual, best_cone = map_stop_measures(
+            world.incidence, self.occ, self.observed, config.map.lattice_mm**3
+        )
+        self.hideable = hideable_points(world.geometry, self.observed, stop.min_tumor_radius_mm)
+        hide = float(self.hideable.sum())
+        hide_frac = hide / max(1, len(self.observed))
+        ref = self._stop_ref
+        if stop.rule == "map" and stop.map_says_done(
+            residual / ref[0], best_cone / ref[1], hide_frac
+        ):
+            self.stop_reason = "map"
+            return None
+        t0 = time.perf_counter()
+        path, goal = self.planner.next_path(self.context(), self.current)
+        t_search = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        replan_mm = self.planner.replan_mm
+        budget = float("inf") if replan_mm is None else float(replan_mm)
+        if len(path) < 2:
+            segment, met = [self.current], False
+            self.stop_reason = "stuck"
+        else:
+            segment, met = self.execute(path, budget)
+        t_sense = (time.perf_counter() - t0) * 1e3
+        rec = IterationRecord(
+            iteration=self.iteration,
+            arc_length_mm=self.length_mm,
+            detection_fraction=self.detection,
+            max_ei=float(self.g.max()) if len(self.g) else 0.0,
+            goal_vertex=goal,
+            segment=segment,
+            map_update_ms=t_map,
+            ei_ms=t_ei,
+            vertex_values_ms=t_vv,
+            search_ms=t_search,
+            sensing_ms=t_sense,
+            new_points=n_new,
+            residual_mm3=residual,
+            best_cone_mm3=best_cone,
+            hideable_mm3=hide * config.map.lattice_mm**3,
+        )
+        self.records.append(rec)
+        for key in self.timings:
+            self.timings[key] += getattr(rec, key)
+        if met:
+            self.stop_reason = "target"
+        elif self.length_mm >= stop.max_length_mm:
+            self.stop_reason = "length_budget"
+        elif self.iteration >= stop.max_iterations:
+            self.stop_reason = "iteration_budget"
+        return rec
+
+    def view(self, record: IterationRecord) -> IterationView:
+        """What ``on_iteration`` callbacks see (the arrays are the episode's own)."""
+        world = self.world
+        return IterationView(
+            record=record,
+            query_points_mm=world.query_points_mm,
+            occupancy=self.occ,
+            ei=self.ei,
+            probe_position_mm=self.positions[-1],
+            probe_normal=world.normals[self.current],
+            path_positions_mm=np.asarray(self.positions),
+        )
+
+    def result(self, *, method: str, seed: int) -> EpisodeResult:
+        """Absorb what was sensed since the last update, score the final map, and report."""
+        world, stop = self.world, self.config.stop
+        scenario = world.scenario
+        t0 = time.perf_counter()
+        self.update_map()
+        self.timings["map_update_ms"] += (time.perf_counter() - t0) * 1e3
+        occ_eval, _ = self.map.predict(world.eval_phi)
+        labels = scenario.anatomy.eval_labels
+        score = auprc(labels, occ_eval)
+        timings = dict(self.timings)
+        timings["total_ms"] = (time.perf_counter() - self._t_start) * 1e3
+        reason = self.stop_reason
+        # Under the map rule "reached" means the target was crossed before the map stopped.
+        reached = reason == "target" or (stop.rule == "map" and self.crossed_at is not None)
+        n_tumor = len(world.tumor_points_mm)
+        curve = self.curve
+        return EpisodeResult(
+            scenario_id=scenario.id,
+            method=method,
+            start_vertex=self.start,
+            seed=int(seed),
+            reached=reached,
+            stop_reason=reason,
+            arc_length_mm=float(self.crossed_at if self.crossed_at is not None else self.length_mm),
+            total_length_mm=float(self.length_mm),
+            iterations=self.iteration,
+            detection_fraction=self.detection,
+            reachable_fraction=(world.n_reachable / n_tumor) if n_tumor else 1.0,
+            auprc=score,
+            positive_rate=float(labels.mean()) if len(labels) else 0.0,
+            path=[int(v) for v in self.path],
+            path_positions_mm=[[float(x) for x in p] for p in self.positions],
+            detection_curve=[[0.0, 0.0], *curve] if curve and curve[0][0] > 0 else curve,
+            timings=timings,
+            records=self.records,
+            config=self.config.to_dict(),
+            eval_occupancy=occ_eval,
+            stop_rule=stop.rule,
+            crossed_target=self.crossed_at is not None,
+        )
+
+
+def run_episode(
+    scenario: Scenario,
+    method: str,
+    *,
+    config: EpisodeConfig | None = None,
+    start_vertex: int | None = None,
+    seed: int = 0,
+    world: World | None = None,
+    on_iteration: Callable[[IterationView], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> EpisodeResult:
+    """Run one sensing episode of ``method`` on ``scenario``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    method : str — a registered method (``registry.available_methods()``).
+    config : EpisodeConfig — sensor, map, planner, stop and method settings (defaults: paper).
+    start_vertex : int — the first pose; drawn from ``seed`` when None.
+    seed : int — recorded with the result; draws the start vertex when not given.
+    world : World — precomputed sensing geometry (built and cached when None).
+    on_iteration : called after every iteration with an :class:`IterationView`.
+    should_cancel : polled before every iteration; True raises :class:`EpisodeCancelled`.
+    """
+    config = config or EpisodeConfig()
+    planner = make_planner(method, config)
+    if world is None:
+        world = build_world(scenario, config)
+    if start_vertex is None:
+        start_vertex = start_vertex_for(scenario, seed)
+    ep = Episode(world, config, planner, int(start_vertex))
+    ep.sense_start()
+    while not ep.done:
+        if should_cancel is not None and should_cancel():
+            raise EpisodeCancelled(f"episode of {method} on {scenario.id} cancelled")
+        rec = ep.step()
+        if rec is not None and on_iteration is not None:
+            on_iteration(ep.view(rec))
+    return ep.result(method=method, seed=seed)

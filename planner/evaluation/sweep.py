@@ -1,0 +1,395 @@
+"""Evaluation sweeps: every method × scenario × start, over a ``concurrent.futures`` executor.
+
+A sweep is a list of scenario *sources* (synthetic layouts or stored scenario
+directories), a list of methods and a number of random starts per scenario. Trial
+``(scenario, j)`` has seed ``trial_seed(seed, scenario key, j)``, which draws its start
+vertex; every method starts there, so methods are compared on the same trials.
+
+Work is split into chunks of starts per scenario so each worker builds a scenario's
+sensing world once. Results are written to ``out_dir``:
+
+- ``results.json`` — ``{"config": {...}, "trials": [...]}``;
+- ``summary.md`` — the per-method table (see :mod:`anatomap.planner.evaluation.report`);
+- figures (PNG), unless ``figures=False``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from anatomap.planner import __version__
+from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
+from anatomap.planner.config import METHODS, EpisodeConfig
+from anatomap.planner.episode import EpisodeResult, run_episode, start_vertex_for
+from anatomap.planner.errors import ConfigError
+from anatomap.planner.scenario import Scenario, load_scenario, read_manifest
+from anatomap.planner.scenario.synthetic import SyntheticSpec, make_synthetic
+from anatomap.planner.sensing.world import build_world
+from anatomap.planner.storage import atomic_write_json
+
+__all__ = [
+    "ScenarioSource",
+    "StoredSource",
+    "SyntheticSource",
+    "compare_to_baseline",
+    "make_executor",
+    "parse_methods",
+    "run_evaluation",
+    "summarize",
+    "trial_seed",
+    "write_json_atomic",
+]
+
+
+@dataclass(frozen=True)
+class SyntheticSource:
+    """Synthetic layout ``layout`` drawn with ``seed``."""
+
+    layout: int
+    seed: int = 0
+    spec: SyntheticSpec | None = None
+
+    @property
+    def key(self) -> str:
+        return f"synthetic-{self.seed}-{self.layout}"
+
+    def load(self) -> Scenario:
+        return make_synthetic(self.layout, seed=self.seed, spec=self.spec)
+
+
+@dataclass(frozen=True)
+class StoredSource:
+    """A scenario directory in a store."""
+
+    path: str
+
+    @property
+    def key(self) -> str:
+        return str(read_manifest(self.path)["id"])
+
+    def load(self) -> Scenario:
+        return load_scenario(self.path)
+
+
+ScenarioSource = SyntheticSource | StoredSource
+
+
+def trial_seed(seed: int, key: str, start_index: int) -> int:
+    """Stable 31-bit seed of trial ``start_index`` on scenario ``key``."""
+    digest = hashlib.sha256(f"{seed}:{key}:{start_index}".encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def parse_methods(spec: str | Sequence[str]) -> list[str]:
+    """``"all"`` or a comma-separated list → validated method names."""
+    names = spec.split(",") if isinstance(spec, str) else list(spec)
+    names = [n.strip() for n in names if n.strip()]
+    if names == ["all"]:
+        return list(METHODS)
+    bad = [n for n in names if n not in METHODS]
+    if bad or not names:
+        raise ConfigError(
+            f"unknown method(s) {bad or names}; choose from all, {', '.join(METHODS)}"
+        )
+    return names
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None) -> Executor | None:
+    """A Dask executor when ``scheduler`` is given, else a local process pool.
+
+    ``workers=1`` without a scheduler returns None: run in this process.
+    """
+    if scheduler:
+        from distributed import Client
+
+        return Client(scheduler).get_executor()
+    n = workers or os.cpu_count() or 1
+    if n <= 1:
+        return None
+    return ProcessPoolExecutor(max_workers=n, initializer=_single_threaded_blas)
+
+
+def _single_threaded_blas() -> None:
+    """One BLAS thread per worker process: the workers already fill the cores."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+_SCENARIOS: BoundedCache[ScenarioSource, Scenario] = BoundedCache(SCENARIO_CACHE_SIZE)
+
+
+def _scenario(source: ScenarioSource) -> Scenario:
+    """``source.load()``, reused across the chunks a worker process runs."""
+    return _SCENARIOS.get_or_create(source, source.load)
+
+
+def trial_record(result: EpisodeResult, start_index: int) -> dict[str, Any]:
+    """The JSON record of one trial (the full path, curve and per-iteration figures)."""
+    return {
+        "method": result.method,
+        "scenario": result.scenario_id,
+        "start": result.start_vertex,
+        "start_index": start_index,
+        "seed": result.seed,
+        "arc_length_mm": result.arc_length_mm,
+        "total_length_mm": result.total_length_mm,
+        "reached": result.reached,
+        "stop_reason": result.stop_reason,
+        "detection_fraction": result.detection_fraction,
+        "reachable_fraction": result.reachable_fraction,
+        "auprc": result.auprc,
+        "positive_rate": result.positive_rate,
+        "iterations": result.iterations,
+        "path": result.path,
+        "detection_curve": result.detection_curve,
+        "timings": result.timings,
+        "per_iteration": [
+            {
+                "arc_length_mm": r.arc_length_mm,
+                "detection_fraction": r.detection_fraction,
+                "max_ei": r.max_ei,
+                "goal": r.goal_vertex,
+                "map_update_ms": r.map_update_ms,
+                "ei_ms": r.ei_ms,
+                "vertex_values_ms": r.vertex_values_ms,
+                "search_ms": r.search_ms,
+                "residual_mm3": r.residual_mm3,
+                "best_cone_mm3": r.best_cone_mm3,
+                "hideable_mm3": r.hideable_mm3,
+            }
+            for r in result.records
+        ],
+        # Stop-rule figures: under "map" arc_length_mm is the length at the detection
+        # target's crossing and total_length_mm the length at the map's stop.
+        "stop_rule": result.stop_rule,
+        "crossed_target": result.crossed_target,
+        "length_beyond_target_mm": (
+            result.total_length_mm - result.arc_length_mm if result.crossed_target else math.nan
+        ),
+    }
+
+
+def run_chunk(
+    source: ScenarioSource,
+    start_indices: Sequence[int],
+    methods: Sequence[str],
+    config: dict[str, Any],
+    seed: int,
+) -> list[dict[str, Any]]:
+    """Run every method on trials ``start_indices`` of ``source`` (the unit of work).
+
+    BLAS runs single-threaded here, in-process or in a worker, so a trial's result does
+    not depend on ``--workers`` (threaded reductions round differently).
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        scenario = _scenario(source)
+        cfg = EpisodeConfig.from_dict(config)
+        world = build_world(scenario, cfg)
+        out = []
+        for j in start_indices:
+            s = trial_seed(seed, scenario.id, j)
+            start = start_vertex_for(scenario, s)
+            for m in methods:
+                res = run_episode(scenario, m, config=cfg, start_vertex=start, seed=s, world=world)
+                out.append(trial_record(res, j))
+        return out
+
+
+def run_evaluation(
+    sources: Sequence[ScenarioSource],
+    methods: Sequence[str],
+    starts: int,
+    out_dir: str | os.PathLike[str] | None,
+    *,
+    config: EpisodeConfig | None = None,
+    seed: int = 0,
+    executor: Executor | None = None,
+    progress: bool = True,
+    figures: bool = True,
+    extra_config: dict[str, Any] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run the sweep and write ``results.json``, ``summary.md`` and figures to ``out_dir``.
+
+    Returns the results document (``{"config", "trials", "summary"}``).
+    """
+    if starts < 1:
+        raise ConfigError(f"starts must be >= 1, got {starts}")
+    if not sources:
+        raise ConfigError("no scenarios to evaluate")
+    methods = parse_methods(methods)
+    config = config or EpisodeConfig()
+    cfg_dict = config.to_dict()
+    n_workers = getattr(executor, "_max_workers", None) or 2
+    chunk = max(1, math.ceil(starts / max(1, n_workers)))
+    chunks = [
+        (src, list(range(s, min(starts, s + chunk))))
+        for src in sources
+        for s in range(0, starts, chunk)
+    ]
+    total = len(sources) * starts * len(methods)
+    t0 = time.perf_counter()
+    trials: list[dict[str, Any]] = []
+    bar = _progress(total, progress)
+    try:
+        if executor is None:
+            for src, idx in chunks:
+                trials += run_chunk(src, idx, methods, cfg_dict, seed)
+                bar.update(len(idx) * len(methods))
+        else:
+            futures: list[Future[list[dict[str, Any]]]] = [
+                executor.submit(run_chunk, src, idx, methods, cfg_dict, seed) for src, idx in chunks
+            ]
+            for fut in as_completed(futures):
+                got = fut.result()
+                trials += got
+                bar.update(len(got))
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    order = {m: k for k, m in enumerate(methods)}
+    trials.sort(key=lambda t: (t["scenario"], t["start_index"], order[t["method"]]))
+    doc: dict[str, Any] = {
+        "config": {
+            "anatomap_version": __version__,
+            "episode": cfg_dict,
+            "methods": list(methods),
+            "scenarios": [_describe(s) for s in sources],
+            "starts": starts,
+            "seed": seed,
+            "python": platform.python_version(),
+            **(extra_config or {}),
+        },
+        "wall_seconds": wall,
+        "trials": trials,
+    }
+    doc["summary"] = summarize(trials, methods)
+    if out_dir is not None:
+        from anatomap.planner.evaluation import report
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "results.json", doc)
+        report.write_summary(out / "summary.md", doc)
+        if figures:
+            report.write_figures(out, doc, sources, config)
+        if log:
+            log(f"wrote {out / 'results.json'}, {out / 'summary.md'}")
+    return doc
+
+
+def _describe(src: ScenarioSource) -> dict[str, Any]:
+    if isinstance(src, SyntheticSource):
+        return {"kind": "synthetic", "layout": src.layout, "seed": src.seed, "id": src.key}
+    return {"kind": "stored", "path": str(src.path), "id": src.key}
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="trials", unit="trial", disable=not enabled, smoothing=0.1)
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if arr.size == 0:
+        return math.nan, math.nan
+    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+
+
+def summarize(trials: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+    """Per method: arc length (mm) mean ± std, reached count, AUPRC, ratios."""
+    rows: dict[str, Any] = {}
+    for m in methods:
+        ts = [t for t in trials if t["method"] == m]
+        arc_m, arc_s = _mean_std([t["arc_length_mm"] for t in ts])
+        au_m, au_s = _mean_std([t["auprc"] for t in ts])
+        iters = [it for t in ts for it in t.get("per_iteration", [])]
+        it_ms = [
+            i["map_update_ms"] + i["ei_ms"] + i["vertex_values_ms"] + i["search_ms"] for i in iters
+        ]
+        rows[m] = {
+            "trials": len(ts),
+            "reached": sum(bool(t["reached"]) for t in ts),
+            "arc_length_mm_mean": arc_m,
+            "arc_length_mm_std": arc_s,
+            "auprc_mean": au_m,
+            "auprc_std": au_s,
+            "positive_rate_mean": _mean_std([t["positive_rate"] for t in ts])[0],
+            "detection_mean": _mean_std([t["detection_fraction"] for t in ts])[0],
+            "median_iteration_ms": float(np.median(it_ms)) if it_ms else math.nan,
+        }
+    for ref in ("ours", "oracle"):
+        base = rows.get(ref, {}).get("arc_length_mm_mean", math.nan)
+        for m in rows:
+            rows[m][f"ratio_to_{ref}"] = (
+                rows[m]["arc_length_mm_mean"] / base if base and math.isfinite(base) else math.nan
+            )
+    return rows
+
+
+def write_json_atomic(path: str | os.PathLike[str], doc: Any) -> None:
+    """Write ``doc`` as JSON to ``path``, atomically and durably.
+
+    A thin wrapper of :func:`anatomap.planner.storage.atomic_write_json`. Non-finite
+    floats are written as ``NaN`` / ``Infinity`` (Python's JSON dialect, which
+    :func:`json.load` reads back); numpy scalars and arrays become plain numbers and lists.
+    """
+    atomic_write_json(path, doc, allow_nan=True, default=_json_default)
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def compare_to_baseline(
+    doc: dict[str, Any], baseline: dict[str, Any], tolerance: float
+) -> list[str]:
+    """Regressions of ``doc`` against ``baseline``: one line per failing method/metric.
+
+    A method regresses when its mean arc length exceeds the baseline's by more than
+    ``tolerance`` (relative), or its mean AUPRC falls below the baseline's by more than
+    ``tolerance`` (relative). Methods missing from either side are reported.
+    """
+    if not 0 <= tolerance < 10:
+        raise ConfigError(f"tolerance must be in [0, 10), got {tolerance}")
+    base = baseline.get("summary") or summarize(
+        baseline.get("trials", []), baseline.get("config", {}).get("methods", [])
+    )
+    now = doc["summary"]
+    problems = []
+    for m, b in base.items():
+        if m not in now:
+            problems.append(f"{m}: in the baseline but not evaluated")
+            continue
+        arc, barc = now[m]["arc_length_mm_mean"], b["arc_length_mm_mean"]
+        if math.isfinite(barc) and (not math.isfinite(arc) or arc > barc * (1 + tolerance)):
+            problems.append(
+                f"{m}: mean arc length {arc:.1f} mm > baseline {barc:.1f} mm × {1 + tolerance:g}"
+            )
+        au, bau = now[m]["auprc_mean"], b["auprc_mean"]
+        if math.isfinite(bau) and (not math.isfinite(au) or au < bau * (1 - tolerance)):
+            problems.append(f"{m}: mean AUPRC {au:.3f} < baseline {bau:.3f} × {1 - tolerance:g}")
+        if now[m]["reached"] < b["reached"] and now[m]["trials"] == b["trials"]:
+            problems.append(f"{m}: reached {now[m]['reached']} trials, baseline {b['reached']}")
+    return problems

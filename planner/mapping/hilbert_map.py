@@ -1,0 +1,194 @@
+"""Bayesian Hilbert map (Senanayake & Ramos 2017): an online Bayesian kernel logistic map.
+
+The occupancy probability of a point ``x`` is ``σ(wᵀφ(x))`` with RBF features
+``φ_j(x) = exp(-‖x − h_j‖² / (2ℓ²))`` over hinge points ``h_j`` on a regular lattice, cut
+to zero beyond ``truncate · ℓ`` (sparse features). The weights have a Gaussian
+posterior ``N(μ, P⁻¹)`` learned by variational EM with the Jaakkola–Jordan bound; each
+update's posterior is the next update's prior.
+
+Two updates are implemented:
+
+``coupled``
+    The precision ``P`` is kept as a sparse matrix (hinges couple only through data
+    points that see both); the mean solves ``P μ = P₀ μ₀ + Φᵀ(y − ½)`` by Jacobi-
+    preconditioned conjugate gradients, warm-started from the previous mean.
+``diagonal``
+    The published fast variant: every weight is updated as if it alone explained the
+    data (diagonal precision). Cheap, but overlapping hinges each absorb the same
+    evidence, so the summed logit is over-counted.
+
+Predictive variance of the logit, ``s² = φᵀ P⁻¹ φ``, is approximated with the diagonal
+of the precision, ``s² ≈ Σ_j φ_j² / P_jj`` (exact for the diagonal update, a lower bound
+per term for the coupled one). The occupancy mean uses the probit approximation
+``σ(a / √(1 + π s²/8))``; its standard deviation is the part of the Bernoulli spread
+due to weight uncertainty, ``√(p̄(1 − p̄)(1 − 1/√(1 + π s²/8)))``, which never exceeds 0.5.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+from scipy.sparse.linalg import cg
+
+from anatomap.planner.config import MapConfig
+
+__all__ = ["HilbertMap", "hinge_lattice"]
+
+
+def hinge_lattice(
+    box_min_mm: NDArray[np.floating], box_max_mm: NDArray[np.floating], shape: tuple[int, ...]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Hinge points filling the box corner to corner: ((M, 3) points, (3,) spacing mm)."""
+    axes = [np.linspace(lo, hi, n) for lo, hi, n in zip(box_min_mm, box_max_mm, shape, strict=True)]
+    spacing = np.array(
+        [(hi - lo) / (n - 1) for lo, hi, n in zip(box_min_mm, box_max_mm, shape, strict=True)]
+    )
+    g = np.meshgrid(*axes, indexing="ij")
+    return np.stack([a.ravel() for a in g], axis=1), spacing
+
+
+def _lam(xi: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Jaakkola–Jordan λ(ξ) = tanh(ξ/2) / (4ξ), with λ(0) = 1/8."""
+    xi = np.abs(xi)
+    out = np.full_like(xi, 0.125)
+    big = xi > 1e-6
+    out[big] = np.tanh(xi[big] / 2.0) / (4.0 * xi[big])
+    return out
+
+
+class HilbertMap:
+    """Online Bayesian Hilbert map over an axis-aligned box.
+
+    Parameters
+    ----------
+    box_min_mm, box_max_mm : (3,) float
+        The anatomy box (world frame, mm) the hinge lattice fills.
+    config : MapConfig
+        Hinge lattice shape, kernel width, truncation, prior, update rule.
+    """
+
+    def __init__(
+        self,
+        box_min_mm: NDArray[np.floating],
+        box_max_mm: NDArray[np.floating],
+        config: MapConfig | None = None,
+    ) -> None:
+        self.config = config or MapConfig()
+        self.box_min_mm = np.asarray(box_min_mm, dtype=np.float64)
+        self.box_max_mm = np.asarray(box_max_mm, dtype=np.float64)
+        self.hinges_mm, self.spacing_mm = hinge_lattice(
+            self.box_min_mm, self.box_max_mm, self.config.hinges
+        )
+        self.length_scale_mm = float(self.config.length_scale_factor * self.spacing_mm.mean())
+        self.n_hinges = len(self.hinges_mm)
+        m = self.n_hinges
+        self.mean = np.zeros(m)
+        p0 = 1.0 / self.config.prior_variance
+        self.precision: sparse.csr_matrix = sparse.identity(m, format="csr") * p0
+        self._diag = np.full(m, p0)
+        self.n_updates = 0
+        self.n_points_seen = 0
+
+    # ------------------------------------------------------------------ features
+    def features(self, points_mm: NDArray[np.floating]) -> sparse.csr_matrix:
+        """Sparse RBF features, (P, M) csr float64 (kernel cut beyond truncate · ℓ)."""
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        ell = self.length_scale_mm
+        cut = self.config.truncate * ell
+        shape = np.array(self.config.hinges)
+        half = np.ceil(cut / self.spacing_mm).astype(int)
+        offsets = np.stack(
+            np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1
+        ).reshape(-1, 3)
+        base = np.rint((pts - self.box_min_mm) / self.spacing_mm).astype(np.int64)
+        strides = np.array([shape[1] * shape[2], shape[2], 1])
+        rows_out: list[NDArray[np.int64]] = []
+        cols_out: list[NDArray[np.int64]] = []
+        vals_out: list[NDArray[np.float64]] = []
+        chunk = max(1, 400_000 // len(offsets))
+        for s in range(0, len(pts), chunk):
+            b = base[s : s + chunk]
+            idx = b[:, None, :] + offsets[None, :, :]  # (c, S, 3)
+            valid = np.all((idx >= 0) & (idx < shape), axis=2)
+            hin = self.box_min_mm + idx * self.spacing_mm
+            d2 = np.sum((hin - pts[s : s + chunk, None, :]) ** 2, axis=2)
+            keep = valid & (d2 <= cut * cut)
+            r, o = np.nonzero(keep)
+            rows_out.append(r + s)
+            cols_out.append(idx[r, o] @ strides)
+            vals_out.append(np.exp(-d2[r, o] / (2.0 * ell * ell)))
+        rows = np.concatenate(rows_out) if rows_out else np.zeros(0, np.int64)
+        cols = np.concatenate(cols_out) if cols_out else np.zeros(0, np.int64)
+        vals = np.concatenate(vals_out) if vals_out else np.zeros(0)
+        return sparse.csr_matrix((vals, (rows, cols)), shape=(len(pts), self.n_hinges))
+
+    # ------------------------------------------------------------------ update
+    def update(
+        self,
+        phi: sparse.csr_matrix,
+        labels: NDArray[np.bool_],
+        weights: NDArray[np.floating] | None = None,
+    ) -> None:
+        """Absorb observations: feature rows ``phi`` (n, M), binary ``labels`` (n,).
+
+        ``weights`` (n,) counts repeated observations: weight k is exactly k copies.
+        """
+        if phi.shape[0] == 0:
+            return
+        y = np.asarray(labels, dtype=np.float64)
+        wts = np.ones(len(y)) if weights is None else np.asarray(weights, dtype=np.float64)
+        rhs_data = phi.T @ (wts * (y - 0.5))
+        p0 = self.precision
+        b0 = p0 @ self.mean
+        d0 = self._diag
+        mean = self.mean
+        phi_sq = phi.multiply(phi).tocsr()
+        for _ in range(self.config.em_iterations):
+            # E-step: ξ² = E[(wᵀφ)²] under the current posterior estimate.
+            a = phi @ mean
+            s2 = phi_sq @ (1.0 / self._diag)
+            lam = wts * _lam(np.sqrt(s2 + a * a))
+            if self.config.update == "diagonal":
+                diag = d0 + 2.0 * (phi_sq.T @ lam)
+                mean = (d0 * self.mean + rhs_data) / diag
+                self._diag = diag
+                self.precision = sparse.diags(diag, format="csr")
+            else:
+                prec = (p0 + 2.0 * (phi.T @ sparse.diags(lam) @ phi)).tocsr()
+                diag = prec.diagonal()
+                m_inv = sparse.diags(1.0 / diag)
+                mean, _ = cg(
+                    prec, b0 + rhs_data, x0=mean, rtol=self.config.cg_rtol, maxiter=500, M=m_inv
+                )
+                self._diag = diag
+                self.precision = prec
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.n_updates += 1
+        self.n_points_seen += int(wts.sum())
+
+    # ------------------------------------------------------------------ predict
+    def logit_moments(
+        self, phi: sparse.csr_matrix, phi_sq: sparse.csr_matrix | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Mean and variance of the logit ``wᵀφ`` at feature rows ``phi``."""
+        if phi_sq is None:
+            phi_sq = phi.multiply(phi).tocsr()
+        return np.asarray(phi @ self.mean), np.asarray(phi_sq @ (1.0 / self._diag))
+
+    def predict(
+        self, phi: sparse.csr_matrix, phi_sq: sparse.csr_matrix | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Occupancy mean (probit approximation) and bounded standard deviation (≤ 0.5)."""
+        a, s2 = self.logit_moments(phi, phi_sq)
+        kappa = 1.0 / np.sqrt(1.0 + math.pi * s2 / 8.0)
+        p = 1.0 / (1.0 + np.exp(-a * kappa))
+        std = np.sqrt(np.clip(p * (1.0 - p) * (1.0 - kappa), 0.0, 0.25))
+        return p, std
+
+    def predict_points(
+        self, points_mm: NDArray[np.floating]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return self.predict(self.features(points_mm))

@@ -1,0 +1,237 @@
+"""The simulated sensing world of one scenario: the noiseless sensor and what it precomputes.
+
+A :class:`World` is built once per (scenario, sensor, map settings) and shared by every
+episode on it. It holds
+
+- the **query lattice**: points on a regular ``lattice_mm`` grid inside the organ and
+  within the sensor's reach. The sensor observes these points (a cone samples the
+  lattice points it contains, labelled from the ground truth), and EI is evaluated on
+  them. A fixed world lattice (not a pose-attached template) lets the episode know which
+  tissue has been seen; whether a re-seen point is fed to the map again is
+  ``map.repeat_observations`` (default True, as in the paper: a point seen by k sensing
+  steps counts k times).
+- the **vertex incidence**: which lattice points lie in each workspace vertex's cone
+  (for the vertex values ``g(V)``);
+- the tumor points and which of them any workspace cone can reach (detection is
+  measured over reachable points; the reachable share is reported);
+- the map's features of the lattice and of the evaluation points.
+
+The part a planner may see is split off as :class:`SensingGeometry` (``world.geometry``):
+the workspace, the sensor, the lattice and the cone incidence, but no label, tumor or
+truth volume. The organ's extent (which lattice points lie inside the organ) is part of
+the geometry: the pre-operative segmentation gives the organ; only the tumors are
+unknown.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.geometry.cone import Cone, LatticeIndex
+from anatomap.planner.geometry.points import lattice_points
+from anatomap.planner.mapping.hilbert_map import HilbertMap
+from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Scenario, Workspace
+from anatomap.planner.search import Graph
+
+__all__ = ["SensingGeometry", "SensingResult", "World", "build_world"]
+
+
+@dataclass
+class SensingResult:
+    """What a batch of poses sensed, and the per-pose detections.
+
+    ``observed`` lists the lattice ids inside each pose's cone, concatenated over the
+    poses (an id appears once per pose that saw it).
+    """
+
+    observed: NDArray[np.int64]
+    tumor_hits: list[NDArray[np.int64]]
+
+
+class SensingGeometry:
+    """What a planner may know of the world: the workspace graph, the sensor and the
+    query lattice with each vertex cone's lattice points. No labels, no tumors, no
+    truth volume: a planner that receives this cannot read the ground truth.
+
+    Attributes
+    ----------
+    workspace : Workspace — poses, normals, edges and the resampling grid.
+    positions_mm, normals : (N, 3) float64 — vertex positions (RAS mm) and inward normals.
+    edges : (E, 2) int64; edge_lengths_mm : (E,) float64.
+    graph : Graph — the workspace adjacency; vertex_tree : cKDTree over the positions.
+    cone : Cone — the sensor.
+    lattice : LatticeIndex — world lattice → query point id (−1: not a query point).
+    query_points_mm : (Q, 3) float64 — lattice points inside the organ, in some cone.
+    incidence : (N, Q) csr bool — lattice points inside each vertex's cone.
+    """
+
+    def __init__(
+        self,
+        workspace: Workspace,
+        cone: Cone,
+        lattice: LatticeIndex,
+        query_points_mm: NDArray[np.float64],
+        incidence: sparse.csr_matrix,
+    ) -> None:
+        self.workspace = workspace
+        self.positions_mm = workspace.positions_mm
+        self.normals = workspace.normals
+        self.edges = workspace.edges
+        self.edge_lengths_mm = workspace.edge_lengths_mm
+        self.graph = Graph(workspace.n_vertices, workspace.edges)
+        self.vertex_tree = cKDTree(workspace.positions_mm)
+        self.cone = cone
+        self.lattice = lattice
+        self.query_points_mm = query_points_mm
+        self.incidence = incidence
+        self._incidence_csc: sparse.csc_matrix | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def incidence_csc(self) -> sparse.csc_matrix:
+        """``incidence`` in column form (built once: column slices are cheap)."""
+        with self._lock:
+            if self._incidence_csc is None:
+                self._incidence_csc = self.incidence.tocsc()
+            return self._incidence_csc
+
+
+class World:
+    """The simulated world of a scenario: its :class:`SensingGeometry` (``geometry``)
+    plus the ground truth the noiseless sensor reads and detection is measured on.
+
+    Planners get only ``geometry``; the episode loop, the sensor and the oracle's truth
+    channel use the rest.
+    """
+
+    def __init__(self, scenario: Scenario, config: EpisodeConfig) -> None:
+        self.scenario = scenario
+        self.config = config
+        cone = config.sensor.cone()
+        ws = scenario.workspace
+
+        # Query lattice: inside the organ and inside at least one vertex cone.
+        sp = config.map.lattice_mm
+        box_min, box_max = scenario.anatomy.box_min_mm, scenario.anatomy.box_max_mm
+        axes_1d = [np.arange(lo + sp / 2, hi, sp) for lo, hi in zip(box_min, box_max, strict=True)]
+        shape = tuple(len(a) for a in axes_1d)
+        origin = np.array([a[0] for a in axes_1d])
+        lat = lattice_points(box_min, box_max, sp)
+        organ = scenario.truth.lookup(lat) >= LABEL_ORGAN
+        ids = np.full(len(lat), -1, dtype=np.int64)
+        ids[organ] = np.arange(int(organ.sum()))
+        index = LatticeIndex(origin, sp, ids.reshape(shape))
+        inc = index.incidence(cone, ws.positions_mm, ws.normals, int(organ.sum()))
+        reach = np.asarray(inc.sum(axis=0)).ravel() > 0
+        keep = np.flatnonzero(reach)
+        remap = np.full(int(organ.sum()), -1, dtype=np.int64)
+        remap[keep] = np.arange(len(keep))
+        inc = inc[:, keep].tocsr()
+        inc.sort_indices()
+        ids[organ] = remap
+        query_points: NDArray[np.float64] = lat[organ][keep]
+        self.geometry = SensingGeometry(
+            ws, cone, LatticeIndex(origin, sp, ids.reshape(shape)), query_points, inc
+        )
+        g = self.geometry
+        # The loop's shorthands (same objects as in ``geometry``).
+        self.cone = cone
+        self.workspace = ws
+        self.positions_mm = g.positions_mm
+        self.normals = g.normals
+        self.edges = g.edges
+        self.edge_lengths_mm = g.edge_lengths_mm
+        self.graph = g.graph
+        self.vertex_tree = g.vertex_tree
+        self.lattice = g.lattice
+        self.query_points_mm = g.query_points_mm
+        self.incidence = g.incidence
+
+        # Ground truth: lattice labels (what the sensor reads) and the tumor points.
+        self.query_labels: NDArray[np.bool_] = (
+            scenario.truth.lookup(self.query_points_mm) == LABEL_TUMOR
+        )
+        tp = scenario.tumor_points_mm
+        self.tumor_points_mm = tp
+        if len(tp):
+            tinc = cone.incidence(ws.positions_mm, ws.normals, tp).tocsr()
+            self.tumor_reachable = np.asarray(tinc.sum(axis=0)).ravel() > 0
+            self.tumor_incidence = tinc
+        else:
+            self.tumor_reachable = np.zeros(0, dtype=bool)
+            self.tumor_incidence = sparse.csr_matrix((ws.n_vertices, 0), dtype=bool)
+        self.n_reachable = int(self.tumor_reachable.sum())
+
+        # Map features of the lattice (rows reused for every observation).
+        probe = HilbertMap(scenario.anatomy.box_min_mm, scenario.anatomy.box_max_mm, config.map)
+        self.phi: sparse.csr_matrix = probe.features(self.query_points_mm)
+        self.phi_sq: sparse.csr_matrix = self.phi.multiply(self.phi).tocsr()
+        self._eval_phi: sparse.csr_matrix | None = None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ helpers
+    def new_map(self) -> HilbertMap:
+        a = self.scenario.anatomy
+        return HilbertMap(a.box_min_mm, a.box_max_mm, self.config.map)
+
+    @property
+    def eval_phi(self) -> sparse.csr_matrix:
+        with self._lock:
+            if self._eval_phi is None:
+                self._eval_phi = self.new_map().features(self.scenario.anatomy.eval_points_mm)
+            return self._eval_phi
+
+    @property
+    def incidence_csc(self) -> sparse.csc_matrix:
+        return self.geometry.incidence_csc
+
+    def sense(
+        self,
+        apexes_mm: NDArray[np.floating],
+        axes: NDArray[np.floating],
+        undetected: NDArray[np.int64],
+    ) -> SensingResult:
+        """Sense at each pose: lattice points observed, and which ``undetected`` tumor
+        point ids each pose's cone contains."""
+        apexes = np.atleast_2d(np.asarray(apexes_mm, dtype=np.float64))
+        axes = np.atleast_2d(np.asarray(axes, dtype=np.float64))
+        _, ids = self.lattice.cone_points(self.cone, apexes, axes)
+        tp = self.tumor_points_mm
+        hits: list[NDArray[np.int64]] = []
+        for k in range(len(apexes)):
+            if len(undetected):
+                inside = self.cone.contains(apexes[k], axes[k], tp[undetected])
+                hits.append(undetected[inside])
+                undetected = undetected[~inside]
+            else:
+                hits.append(np.zeros(0, np.int64))
+        return SensingResult(observed=ids, tumor_hits=hits)
+
+
+_CACHE: OrderedDict[tuple[str, str], World] = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+
+
+def build_world(scenario: Scenario, config: EpisodeConfig, *, cache_size: int = 3) -> World:
+    """The :class:`World` of ``scenario`` under ``config`` (cached per process)."""
+    key_cfg = repr((config.sensor, config.map))
+    key = (scenario.id + ":" + str(id(scenario)), key_cfg)
+    with _CACHE_LOCK:
+        world = _CACHE.get(key)
+        if world is not None:
+            _CACHE.move_to_end(key)
+            return world
+    world = World(scenario, config)
+    with _CACHE_LOCK:
+        _CACHE[key] = world
+        while len(_CACHE) > cache_size:
+            _CACHE.popitem(last=False)
+    return world
