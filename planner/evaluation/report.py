@@ -96,15 +96,23 @@ def write_figures(
     doc: dict[str, Any],
     sources: Sequence[ScenarioSource],
     config: EpisodeConfig,
+    figure_trial: dict[str, Any] | None = None,
+    figure_occupancy: np.ndarray | None = None,
 ) -> list[Path]:
-    """Write the four figures into ``out``; returns their paths."""
+    """Write the figures into ``out``; returns their paths.
+
+    ``figure_trial`` and ``figure_occupancy`` are a trial record of the sweep and its
+    final map at the evaluation points (:func:`~anatomap.planner.evaluation.sweep.run_chunk`
+    keeps them): the occupancy figure draws them, without re-running the episode. Without
+    them that figure is skipped.
+    """
     paths = [_arc_length_bars(out, doc), _detection_curves(out, doc)]
     scenario = sources[0].load()
     trials = [t for t in doc["trials"] if t["scenario"] == scenario.id]
     start = trials[0]["start"] if trials else 0
     paths.append(_planning_iteration(out, scenario, doc["config"]["methods"], config, start))
-    seed = trials[0]["seed"] if trials else 0
-    paths.append(_occupancy(out, scenario, config, start, seed))
+    if figure_trial is not None and figure_occupancy is not None:
+        paths.append(_occupancy(out, scenario, figure_trial, figure_occupancy))
     return paths
 
 
@@ -201,13 +209,10 @@ def _max_projection(
     return img, [lo[0], hi[0], lo[1], hi[1]]
 
 
-def _occupancy(out: Path, scenario: Any, config: EpisodeConfig, start: int, seed: int) -> Path:
-    from anatomap.planner.episode import run_episode
+def _occupancy(out: Path, scenario: Any, trial: dict[str, Any], occ: np.ndarray) -> Path:
     from anatomap.planner.metrics import pr_curve
 
     plt = _plt()
-    res = run_episode(scenario, "ours", config=config, start_vertex=start, seed=seed)
-    occ = res.eval_occupancy if res.eval_occupancy is not None else np.zeros(0)
     pts = scenario.anatomy.eval_points_mm
     labels = scenario.anatomy.eval_labels
     tumor = scenario.tumor_points_mm
@@ -233,7 +238,9 @@ def _occupancy(out: Path, scenario: Any, config: EpisodeConfig, start: int, seed
     )
     axes[2].set_xlabel("recall")
     axes[2].set_ylabel("precision")
-    axes[2].set_title(f"PR curve, AUPRC {res.auprc:.3f}")
+    axes[2].set_title(f"PR curve, AUPRC {trial['auprc']:.3f}")
     axes[2].legend(fontsize=8)
-    fig.suptitle(f"Final map of one 'ours' trial on {scenario.id} (start {start})")
+    fig.suptitle(
+        f"Final map of one '{trial['method']}' trial on {scenario.id} (start {trial['start']})"
+    )
     return _save(plt, fig, out / "occupancy.png")

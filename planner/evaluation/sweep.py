@@ -33,6 +33,7 @@ from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
 from anatomap.planner.config import METHODS, EpisodeConfig
 from anatomap.planner.episode import EpisodeResult, run_episode, start_vertex_for
 from anatomap.planner.errors import ConfigError
+from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import Scenario, load_scenario, read_manifest
 from anatomap.planner.scenario.synthetic import SyntheticSpec, make_synthetic
 from anatomap.planner.sensing.world import build_world
@@ -92,16 +93,17 @@ def trial_seed(seed: int, key: str, start_index: int) -> int:
 
 
 def parse_methods(spec: str | Sequence[str]) -> list[str]:
-    """``"all"`` or a comma-separated list → validated method names."""
+    """``"all"`` (every built-in method) or a comma-separated list of registered
+    methods (built-in or plugin, :func:`~anatomap.planner.planning.registry.available_methods`)
+    → validated method names."""
     names = spec.split(",") if isinstance(spec, str) else list(spec)
     names = [n.strip() for n in names if n.strip()]
     if names == ["all"]:
         return list(METHODS)
-    bad = [n for n in names if n not in METHODS]
+    known = available_methods()
+    bad = [n for n in names if n not in known]
     if bad or not names:
-        raise ConfigError(
-            f"unknown method(s) {bad or names}; choose from all, {', '.join(METHODS)}"
-        )
+        raise ConfigError(f"unknown method(s) {bad or names}; choose from all, {', '.join(known)}")
     return names
 
 
@@ -181,17 +183,26 @@ def trial_record(result: EpisodeResult, start_index: int) -> dict[str, Any]:
     }
 
 
+#: Key of the one trial record that carries its final map (the occupancy figure's), as
+#: a list; :func:`run_evaluation` takes it out before results.json is written.
+FIGURE_OCCUPANCY = "_figure_eval_occupancy"
+
+
 def run_chunk(
     source: ScenarioSource,
     start_indices: Sequence[int],
     methods: Sequence[str],
     config: dict[str, Any],
     seed: int,
+    *,
+    keep_occupancy: str | None = None,
 ) -> list[dict[str, Any]]:
     """Run every method on trials ``start_indices`` of ``source`` (the unit of work).
 
     BLAS runs single-threaded here, in-process or in a worker, so a trial's result does
-    not depend on ``--workers`` (threaded reductions round differently).
+    not depend on ``--workers`` (threaded reductions round differently). With
+    ``keep_occupancy = METHOD``, that method's record of trial 0 also carries its final
+    map at the evaluation points (under :data:`FIGURE_OCCUPANCY`), for the figure.
     """
     from threadpoolctl import threadpool_limits
 
@@ -205,7 +216,10 @@ def run_chunk(
             start = start_vertex_for(scenario, s)
             for m in methods:
                 res = run_episode(scenario, m, config=cfg, start_vertex=start, seed=s, world=world)
-                out.append(trial_record(res, j))
+                rec = trial_record(res, j)
+                if m == keep_occupancy and j == 0 and res.eval_occupancy is not None:
+                    rec[FIGURE_OCCUPANCY] = res.eval_occupancy.tolist()
+                out.append(rec)
         return out
 
 
@@ -245,14 +259,19 @@ def run_evaluation(
     t0 = time.perf_counter()
     trials: list[dict[str, Any]] = []
     bar = _progress(total, progress)
+    # The occupancy figure shows the final map of trial 0 of the first scenario, of
+    # "ours" if it runs (else the first method): kept from the sweep, not re-run.
+    fig_method = "ours" if "ours" in methods else methods[0]
+    keep = [fig_method if figures and src is sources[0] else None for src, _ in chunks]
     try:
         if executor is None:
-            for src, idx in chunks:
-                trials += run_chunk(src, idx, methods, cfg_dict, seed)
+            for (src, idx), k in zip(chunks, keep, strict=True):
+                trials += run_chunk(src, idx, methods, cfg_dict, seed, keep_occupancy=k)
                 bar.update(len(idx) * len(methods))
         else:
             futures: list[Future[list[dict[str, Any]]]] = [
-                executor.submit(run_chunk, src, idx, methods, cfg_dict, seed) for src, idx in chunks
+                executor.submit(run_chunk, src, idx, methods, cfg_dict, seed, keep_occupancy=k)
+                for (src, idx), k in zip(chunks, keep, strict=True)
             ]
             for fut in as_completed(futures):
                 got = fut.result()
@@ -261,6 +280,12 @@ def run_evaluation(
     finally:
         bar.close()
     wall = time.perf_counter() - t0
+    figure_trial = next((t for t in trials if FIGURE_OCCUPANCY in t), None)
+    figure_occupancy = None
+    for t in trials:
+        occ = t.pop(FIGURE_OCCUPANCY, None)
+        if t is figure_trial:
+            figure_occupancy = np.asarray(occ, dtype=np.float64)
     order = {m: k for k, m in enumerate(methods)}
     trials.sort(key=lambda t: (t["scenario"], t["start_index"], order[t["method"]]))
     doc: dict[str, Any] = {
@@ -286,7 +311,7 @@ def run_evaluation(
         write_json_atomic(out / "results.json", doc)
         report.write_summary(out / "summary.md", doc)
         if figures:
-            report.write_figures(out, doc, sources, config)
+            report.write_figures(out, doc, sources, config, figure_trial, figure_occupancy)
         if log:
             log(f"wrote {out / 'results.json'}, {out / 'summary.md'}")
     return doc

@@ -26,7 +26,6 @@ unknown.
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +33,7 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.spatial import cKDTree
 
+from anatomap.planner.caching import WORLD_CACHE_SIZE, BoundedCache
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.geometry.cone import Cone, LatticeIndex
 from anatomap.planner.geometry.points import lattice_points
@@ -216,22 +216,12 @@ class World:
         return SensingResult(observed=ids, tumor_hits=hits)
 
 
-_CACHE: OrderedDict[tuple[str, str], World] = OrderedDict()
-_CACHE_LOCK = threading.Lock()
+_WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)
 
 
-def build_world(scenario: Scenario, config: EpisodeConfig, *, cache_size: int = 3) -> World:
-    """The :class:`World` of ``scenario`` under ``config`` (cached per process)."""
-    key_cfg = repr((config.sensor, config.map))
-    key = (scenario.id + ":" + str(id(scenario)), key_cfg)
-    with _CACHE_LOCK:
-        world = _CACHE.get(key)
-        if world is not None:
-            _CACHE.move_to_end(key)
-            return world
-    world = World(scenario, config)
-    with _CACHE_LOCK:
-        _CACHE[key] = world
-        while len(_CACHE) > cache_size:
-            _CACHE.popitem(last=False)
-    return world
+def build_world(scenario: Scenario, config: EpisodeConfig) -> World:
+    """The :class:`World` of ``scenario`` under ``config``'s sensor and map settings
+    (cached per process, the :data:`~anatomap.planner.caching.WORLD_CACHE_SIZE` most
+    recently used; the cache holds the scenario, so its ``id()`` stays unique)."""
+    key = (f"{scenario.id}:{id(scenario)}", repr((config.sensor, config.map)))
+    return _WORLDS.get_or_create(key, lambda: World(scenario, config))

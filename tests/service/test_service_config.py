@@ -104,7 +104,7 @@ def test_openapi_documents_every_config_field(server) -> None:
         ({"map": {"repeat_observations": 0}}, "map.repeat_observations", "boolean"),
         ({"map": {"hinges": [500, 500, 500]}}, "map.hinges.0", "less than or equal to 64"),
         ({"map": {"hinges": [64, 64, 64]}}, "map.hinges", "262144 hinges"),
-        ({"map": {"hinges": [9, 9]}}, "map.hinges", "3 items"),
+        ({"map": {"hinges": [9, 9]}}, "map.hinges.2", "Field required"),
         ({"map": {"hinges": [9, 9.5, 6]}}, "map.hinges.1", "integer"),
         ({"map": {"hinges": "9,9,6"}}, "map.hinges", ""),
         ({"map": {"update": "fast"}}, "map.update", "'coupled' or 'diagonal'"),
@@ -153,7 +153,8 @@ def test_invalid_config_is_422_naming_the_field(server, config, field, words) ->
         ('"\\ud800x": 1', "body"),
         ('"map": {"' + "k" * 100_000 + '": 1}', "map.kkkk"),
         ('"stop": {"rule": "' + "x" * 100_000 + '"}', "stop.rule"),
-        ('"planner": {"lam": 1' + "0" * 5000 + "}", "planner.lam"),
+        # beyond Python's 4300-digit int parsing limit: the body is not JSON to it (400)
+        ('"planner": {"lam": 1' + "0" * 5000 + "}", None),
         ('"planner": {"lam": 1' + "0" * 400 + "}", "planner.lam"),
     ],
 )
@@ -167,9 +168,9 @@ def test_422_is_safe_for_any_input(server, raw, field) -> None:
             content=text.encode("utf-8", "surrogatepass"),
             headers={"content-type": "application/json"},
         )
-    assert resp.status_code == 422, resp.text[:500]
+    assert resp.status_code == (422 if field else 400), resp.text[:500]
     body = json.loads(resp.content.decode("utf-8"))  # strict UTF-8: no lone surrogates
-    assert body["detail"].startswith(field), body["detail"][:300]
+    assert body["detail"].startswith(field or "There was an error parsing"), body["detail"][:300]
     assert len(resp.content) < 5000, len(resp.content)
 
 
