@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.testing import Server, seed_store
+from anatomap.service.testing import Server, seed_store
 
 TOKEN = "fuzz-token"
 

@@ -24,8 +24,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.ingest import ingest_pair
-from pipeline.phantoms import make_phantom, write_pair
+from anatomap.pipeline.ingest import ingest_pair
+from anatomap.pipeline.phantoms import make_phantom, write_pair
 
 
 def _ingest_child(vol: str, seg: str, store: str) -> int:

@@ -31,7 +31,7 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.testing import TINY_CONFIG, Server, seed_store
+from anatomap.service.testing import TINY_CONFIG, Server, seed_store
 
 QUICK = {**TINY_CONFIG, "stop": {"max_iterations": 3}}
 

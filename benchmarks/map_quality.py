@@ -14,11 +14,10 @@ import json
 import time
 
 import numpy as np
-
-from planner.config import EpisodeConfig, MapConfig
-from planner.metrics import auprc
-from planner.synthetic import make_synthetic
-from planner.world import World
+from anatomap.planner.config import EpisodeConfig, MapConfig
+from anatomap.planner.metrics import auprc
+from anatomap.planner.scenario.synthetic import make_synthetic
+from anatomap.planner.sensing.world import World
 
 
 def full_scan_auprc(

@@ -14,11 +14,10 @@ import json
 import time
 
 import numpy as np
-
-from planner.config import EpisodeConfig
-from planner.episode import run_episode, start_vertex_for
-from planner.synthetic import make_synthetic
-from planner.world import build_world
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.episode import run_episode, start_vertex_for
+from anatomap.planner.scenario.synthetic import make_synthetic
+from anatomap.planner.sensing.world import build_world
 
 
 def main() -> None:
