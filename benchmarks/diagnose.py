@@ -39,12 +39,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.sparse import csgraph
+
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.metrics import length_at_detection
 from anatomap.planner.scenario import Scenario, load_scenario
 from anatomap.planner.scenario.synthetic import make_synthetic
 from anatomap.planner.sensing.world import World, build_world
-from scipy.sparse import csgraph
 
 
 def _scenarios(doc: dict[str, Any]) -> dict[str, Scenario]:

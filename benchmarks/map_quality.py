@@ -14,6 +14,7 @@ import json
 import time
 
 import numpy as np
+
 from anatomap.planner.config import EpisodeConfig, MapConfig
 from anatomap.planner.metrics import auprc
 from anatomap.planner.scenario.synthetic import make_synthetic

@@ -14,6 +14,7 @@ import json
 import time
 
 import numpy as np
+
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.episode import run_episode, start_vertex_for
 from anatomap.planner.scenario.synthetic import make_synthetic

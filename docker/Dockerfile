@@ -11,12 +11,21 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 RUN useradd --create-home --uid 10001 --user-group anatomap \
     && mkdir -p /data && chown anatomap:anatomap /data
 
-WORKDIR /opt/anatomap
+# The four folders become one package, anatomap.{planner,pipeline,service,cli}. The sources
+# are removed after the install, so that nothing but the installed package can be imported
+# (a bare `planner/` in the working directory would otherwise be importable as `planner`).
+WORKDIR /tmp/anatomap-src
 COPY pyproject.toml README.md* ./
 COPY planner ./planner
 COPY pipeline ./pipeline
 COPY service ./service
-RUN pip install .
+COPY cli ./cli
+RUN pip install . \
+    && cd / && rm -rf /tmp/anatomap-src \
+    && python -c "import anatomap.planner, anatomap.pipeline, anatomap.service, anatomap.cli" \
+    && ! python -c "import planner" 2>/dev/null
+
+WORKDIR /home/anatomap
 
 USER anatomap
 VOLUME ["/data"]

@@ -8,10 +8,11 @@ world millimetres whatever the original orientation and anisotropy.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
+
 from anatomap.planner.geometry.cone import Cone
 from anatomap.planner.geometry.points import in_reach, lattice_points
 from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Anatomy, LabelVolume, Workspace
-from numpy.typing import NDArray
 
 __all__ = ["crop_truth", "evaluation_region", "reach_bounds", "resample_nearest"]
 

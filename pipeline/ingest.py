@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from anatomap.pipeline.anatomy import crop_truth, evaluation_region, reach_bounds, resample_nearest
 from anatomap.pipeline.discovery import explicit_case
 from anatomap.pipeline.errors import InputError

@@ -7,10 +7,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from anatomap.planner.scenario import LABEL_TUMOR
 from nibabel.affines import apply_affine
 from numpy.typing import NDArray
 from scipy import ndimage
+
+from anatomap.planner.scenario import LABEL_TUMOR
 
 __all__ = ["TumorComponents", "sample_points", "tumor_components"]
 

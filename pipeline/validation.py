@@ -29,8 +29,9 @@ from typing import Any
 
 import nibabel as nib
 import numpy as np
-from anatomap.pipeline.errors import InputError
 from numpy.typing import NDArray
+
+from anatomap.pipeline.errors import InputError
 
 __all__ = ["LoadedPair", "check_image", "load_pair"]
 

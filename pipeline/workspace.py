@@ -16,11 +16,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from anatomap.planner.geometry.points import knn_normals
-from anatomap.planner.scenario import Workspace, grid_edges
 from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+
+from anatomap.planner.geometry.points import knn_normals
+from anatomap.planner.scenario import Workspace, grid_edges
 
 __all__ = ["WorkspaceParams", "anterior_workspace", "raycast_top"]
 

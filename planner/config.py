@@ -79,9 +79,9 @@ class _Section(BaseModel):
     )
 
 
-def _mm(default: float, lo: float, hi: float, doc: str, *, strict_lo: bool = True) -> Any:
-    bound = {"gt": lo} if strict_lo else {"ge": lo}
-    return Field(default, le=hi, description=doc, **bound)
+def _mm(default: float, lo: float, hi: float, doc: str) -> Any:
+    """A length field in (lo, hi] mm."""
+    return Field(default, gt=lo, le=hi, description=doc)
 
 
 #: One axis of the hinge lattice.

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from scipy import ndimage, sparse
 
 from anatomap.planner.mapping.information import unobserved_weights
-from anatomap.planner.sensing.world import World
+from anatomap.planner.sensing.world import SensingGeometry
 
 __all__ = ["hideable_points", "map_stop_measures", "prior_stop_measures"]
 
@@ -41,7 +41,7 @@ def map_stop_measures(
 
 
 def hideable_points(
-    world: World, observed: NDArray[np.bool_], radius_mm: float
+    world: SensingGeometry, observed: NDArray[np.bool_], radius_mm: float
 ) -> NDArray[np.bool_]:
     """Unobserved query points that could belong to a tumor no cone has touched yet.
 
@@ -55,7 +55,7 @@ def hideable_points(
 
     Parameters
     ----------
-    world : World — its query lattice (``world.lattice.ids``).
+    world : SensingGeometry — its query lattice (``world.lattice.ids``).
     observed : (Q,) bool — query points already inside a sensed cone.
     radius_mm : float — smallest tumor radius the survey must find (mm, > 0).
 

@@ -1,6 +1,7 @@
-"""anatomap service: the FastAPI app, job store, workers, SSE, MCAP logs and the CLI.
+"""anatomap service: the FastAPI app, job store, workers, SSE and MCAP logs.
 
-This package is the composition root: it imports ``planner`` and ``pipeline``.
+It imports :mod:`anatomap.planner` and :mod:`anatomap.pipeline`; the command line
+(:mod:`anatomap.cli`) is the composition root above it.
 
 Run it with ``anatomap serve [--host 127.0.0.1] [--port 8000] [--data DIR]``; settings
 come from ``ANATOMAP_*`` environment variables (:class:`anatomap.service.settings.Settings`) and are

@@ -11,6 +11,10 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+from fastapi import Depends, FastAPI
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse
+
 from anatomap.service.deps import require_token
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import install_error_handlers
@@ -18,9 +22,6 @@ from anatomap.service.jobstore import JobStore
 from anatomap.service.routers import health, jobs, scenarios
 from anatomap.service.settings import Settings
 from anatomap.service.timing import ServerTiming
-from fastapi import Depends, FastAPI
-from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import HTMLResponse
 
 __all__ = ["create_app"]
 

@@ -9,12 +9,13 @@ from __future__ import annotations
 import hmac
 from typing import Annotated
 
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import Unauthorized
 from anatomap.service.jobstore import JobStore
 from anatomap.service.settings import Settings
-from fastapi import Depends, Request
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 __all__ = ["DispatcherDep", "JobStoreDep", "SettingsDep", "require_token"]
 

@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from anatomap.planner.scenario import Scenario
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
@@ -48,6 +47,8 @@ from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrim
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from numpy.typing import NDArray
+
+from anatomap.planner.scenario import Scenario
 
 __all__ = ["FRAME", "MCAP", "TOPICS", "McapLog", "quaternion_x_to", "size_path"]
 

@@ -8,11 +8,12 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
+from fastapi.sse import KEEPALIVE_COMMENT, format_sse_event
+
 from anatomap.service.eventlog import TERMINAL_STATES, EventTail
 from anatomap.service.jobfiles import JobFiles
 from anatomap.service.jobstore import JobStore
 from anatomap.service.mcaplog import size_path
-from fastapi.sse import KEEPALIVE_COMMENT, format_sse_event
 
 __all__ = ["mcap_tail", "sse_events"]
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+
 from anatomap.planner.scenario import save_scenario
 
 TINY_CONFIG: dict[str, Any] = {"map": {"hinges": [9, 9, 6], "lattice_mm": 4.0}}

@@ -15,10 +15,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-from anatomap.service.errors import UploadError, UploadTooLarge
 from fastapi import Request
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
+
+from anatomap.service.errors import UploadError, UploadTooLarge
 
 __all__ = ["FILE_FIELDS", "UploadedPair", "receive_pair"]
 

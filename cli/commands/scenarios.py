@@ -64,6 +64,7 @@ def _row(m: dict[str, Any]) -> tuple[str, ...]:
 
 def _export(store: Path, scenario_id: str, out: Path) -> int:
     import trimesh
+
     from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
     from anatomap.planner.scenario import load_scenario, scenario_dir
 

@@ -28,10 +28,11 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import uvicorn
+    from pydantic import ValidationError
+
     from anatomap.planner.errors import ConfigError
     from anatomap.service.app import create_app
     from anatomap.service.settings import Settings
-    from pydantic import ValidationError
 
     overrides: dict[str, Any] = {}
     if args.data:
