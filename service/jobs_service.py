@@ -8,8 +8,9 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from anatomap.planner.config import METHODS, EpisodeConfig
+from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
+from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import read_manifest, scenario_dir
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import JobConflict, JobNotFound
@@ -43,8 +44,9 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
     Raises ``ScenarioNotFound`` (404) or ``ConfigError`` (422) naming the bad field.
     """
     manifest = manifest_of(settings, body.scenario_id)
-    if body.method not in METHODS:
-        raise ConfigError(f"method must be one of {list(METHODS)}, got {body.method!r}")
+    methods = available_methods()  # built-ins and installed plugins
+    if body.method not in methods:
+        raise ConfigError(f"method must be one of {list(methods)}, got {body.method[:60]!r}")
     config = body.config()  # validated by the schema already (422 naming the field)
     if config.stop.max_iterations > settings.max_iterations:
         raise ConfigError(
@@ -197,8 +199,8 @@ def public_job(settings: Settings, job: Job) -> JobPublic:
         links["log"] = f"{base}/log.mcap"
     return JobPublic(
         id=job.id,
-        kind=job.kind,  # type: ignore[arg-type]
-        state=job.state,  # type: ignore[arg-type]
+        kind=job.kind,
+        state=job.state,
         params={k: v for k, v in job.params.items() if k not in _INTERNAL_PARAMS},
         created_at=job.created_at,
         started_at=started,

@@ -7,7 +7,6 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from anatomap.planner.config import (
-    METHODS,
     EpisodeConfig,
     MapConfig,
     MethodsConfig,
@@ -15,6 +14,7 @@ from anatomap.planner.config import (
     SensorConfig,
     StopConfig,
 )
+from anatomap.planner.planning.registry import available_methods
 
 __all__ = [
     "INVALID_INPUT",
@@ -74,7 +74,12 @@ class JobCreate(_Model):
     """
 
     scenario_id: str = Field(pattern=SCENARIO_ID_PATTERN, examples=["synthetic-0"])
-    method: str = Field("ours", json_schema_extra={"enum": list(METHODS)})
+    method: str = Field(
+        "ours",
+        description="A built-in method or an installed plugin (entry-point group "
+        "anatomap.planners); the enum lists those found when the service started.",
+        json_schema_extra={"enum": list(available_methods())},
+    )
     start_vertex: int | None = Field(None, ge=0, le=10_000_000)
     seed: int = Field(0, ge=0, le=2**32 - 1)
     sensor: SensorConfig = Field(default_factory=SensorConfig)

@@ -14,13 +14,30 @@ def register(sub: argparse._SubParsersAction) -> None:
         "tune",
         help="grid search over λ and the replanning threshold on one scenario",
         description="Run a method for every (λ, replanning threshold) pair on one scenario "
-        "and print the table, best first (the paper tuned both this way).",
+        "and print the table, best first (the paper tuned both this way). λ is planner.lam; "
+        "the threshold goes to the field the method reads: planner.replan_mm (ours, "
+        "straight-line, astar-distance, dijkstra-ei, oracle) or methods.<method>.replan_mm "
+        "(boustrophedon, gain-rate, gain-lookahead, gain-hideable). ours-noreplan never "
+        "replans: only λ is tuned, and --thresholds-mm is refused.",
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--layout", type=int, default=0, help="synthetic layout (default 0)")
     src.add_argument("--scenario", metavar="DIR", help="a stored scenario directory")
-    p.add_argument("--lambdas", type=float, nargs="+", default=[0, 10, 100, 1000, 7000, 70000])
-    p.add_argument("--thresholds-mm", type=float, nargs="+", default=[20, 40, 60, 100, 150])
+    p.add_argument(
+        "--lambdas",
+        type=float,
+        nargs="+",
+        default=None,
+        help="λ values (planner.lam; default 0 10 100 1000 7000 70000)",
+    )
+    p.add_argument(
+        "--thresholds-mm",
+        type=float,
+        nargs="+",
+        default=None,
+        help="replanning thresholds in mm, set on the method's own replanning field "
+        "(default 20 40 60 100 150; none for ours-noreplan, which refuses them)",
+    )
     p.add_argument("--starts", type=int, default=5)
     p.add_argument("--method", default="ours")
     p.add_argument("--seed", type=int, default=0)
@@ -39,10 +56,22 @@ def run(args: argparse.Namespace) -> int:
         parse_methods,
         write_json_atomic,
     )
-    from anatomap.planner.evaluation.tuning import format_table, grid_search
+    from anatomap.planner.evaluation.tuning import (
+        DEFAULT_LAMBDAS,
+        default_thresholds,
+        format_table,
+        grid_field,
+        grid_search,
+    )
 
     config = config_from_args(args)
     (method,) = parse_methods(args.method)
+    lambdas = args.lambdas if args.lambdas is not None else list(DEFAULT_LAMBDAS)
+    if args.thresholds_mm is not None:
+        thresholds = args.thresholds_mm
+    else:
+        thresholds = list(default_thresholds(method))
+    field = grid_field(method, thresholds)
     source: SyntheticSource | StoredSource = (
         StoredSource(args.scenario) if args.scenario else SyntheticSource(args.layout, args.seed)
     )
@@ -50,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         rows = grid_search(
             source,
-            args.lambdas,
-            args.thresholds_mm,
+            lambdas,
+            thresholds,
             starts=args.starts,
             method=method,
             config=config,
@@ -62,8 +91,18 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if executor is not None:
             executor.shutdown()
-    print(f"grid search of {method} on {source.key}, {args.starts} starts each\n")
+    print(f"grid search of {method} on {source.key}, {args.starts} starts each")
+    if field is None:
+        print(f"λ → planner.lam; {method}'s replanning threshold is not tuned\n")
+    else:
+        print(f"λ → planner.lam, threshold → {'.'.join(field)}\n")
     print(format_table(rows))
     if args.out:
-        write_json_atomic(Path(args.out), {"scenario": source.key, "method": method, "rows": rows})
+        doc = {
+            "scenario": source.key,
+            "method": method,
+            "replan_field": ".".join(field) if field is not None else None,
+            "rows": rows,
+        }
+        write_json_atomic(Path(args.out), doc)
     return 0

@@ -8,7 +8,6 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -19,10 +18,17 @@ from anatomap.planner.config import METHODS
 from anatomap.planner.episode import Episode
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.planning import Planner, make_planner
-from anatomap.planner.planning.registry import ENTRY_POINT_GROUP, available_methods
+from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import LabelVolume, Scenario, Tumor
 from anatomap.planner.sensing.world import World
-from anatomap.planner.testing import tiny_config, tiny_scenario
+from anatomap.planner.testing import (
+    EXAMPLE_PLUGIN_METHOD as PLUGIN_METHOD,
+)
+from anatomap.planner.testing import (
+    install_example_plugin,
+    tiny_config,
+    tiny_scenario,
+)
 
 
 def _reachable_objects(root: object) -> list[object]:
@@ -127,60 +133,6 @@ def test_unknown_method_names_the_choices():
 
 # --------------------------------------------------------------------------- plugins
 
-PLUGIN = "anatomap_nearest_plugin"
-PLUGIN_METHOD = "nearest-unsensed"
-
-PLUGIN_SOURCE = '''
-"""A third-party planner: the nearest vertex whose cone still has unsensed tissue."""
-
-import numpy as np
-from scipy.sparse import csgraph
-
-from anatomap.planner.planning.base import PlanContext, unwind
-
-
-class NearestUnsensed:
-    name = "nearest-unsensed"
-
-    def __init__(self, config):
-        self.replan_mm = config.planner.replan_mm
-
-    def next_path(self, ctx: PlanContext, current: int):
-        geo = ctx.geometry
-        unsensed = np.asarray(geo.incidence @ (~ctx.observed).astype(float)).ravel()
-        dist, pred = csgraph.dijkstra(
-            geo.graph.matrix(geo.edge_lengths_mm),
-            directed=True,
-            indices=current,
-            return_predecessors=True,
-        )
-        dist[(unsensed <= 0) | ~np.isfinite(dist)] = np.inf
-        dist[current] = np.inf
-        goal = int(np.argmin(dist))
-        if not np.isfinite(dist[goal]):
-            return [current], current
-        return unwind(pred, current, goal), goal
-'''
-
-
-def _install_plugin(site: Path) -> None:
-    """Install a tiny distribution the way an installer leaves it in site-packages: the
-    package and its ``.dist-info`` with METADATA and entry_points.txt, which
-    ``importlib.metadata`` discovers on ``sys.path``."""
-    pkg = site / PLUGIN
-    pkg.mkdir(parents=True)
-    (pkg / "__init__.py").write_text(textwrap.dedent(PLUGIN_SOURCE))
-    info = site / f"{PLUGIN}-0.1.0.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(
-        f"Metadata-Version: 2.1\nName: {PLUGIN}\nVersion: 0.1.0\nRequires-Dist: anatomap\n"
-    )
-    (info / "entry_points.txt").write_text(
-        f"[{ENTRY_POINT_GROUP}]\n{PLUGIN_METHOD} = {PLUGIN}:NearestUnsensed\n"
-    )
-    (info / "RECORD").write_text("")
-    (info / "top_level.txt").write_text(PLUGIN + "\n")
-
 
 def _run(code: str, site: Path, *args: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(site)}
@@ -196,7 +148,7 @@ def _run(code: str, site: Path, *args: str) -> subprocess.CompletedProcess[str]:
 
 def test_a_plugin_distribution_runs_through_evaluate(tmp_path):
     site = tmp_path / "site"
-    _install_plugin(site)
+    install_example_plugin(site)
     assert PLUGIN_METHOD not in available_methods()  # not on this process's path
     listed = _run(
         "from anatomap.planner.planning.registry import available_methods;"
