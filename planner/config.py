@@ -22,6 +22,7 @@ terms scale by 10 and λ becomes 70 · 10 · 10 = 7000.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator
@@ -42,7 +43,11 @@ __all__ = [
     "PlannerConfig",
     "SensorConfig",
     "StopConfig",
+    "allowed_keys",
+    "describe_input",
+    "explain_error",
     "format_validation_error",
+    "section_model",
 ]
 
 #: Built-in planner names accepted by ``--methods`` and the REST API (third-party
@@ -384,34 +389,61 @@ def format_validation_error(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors(include_url=False):
         loc = ".".join(str(x) for x in err["loc"]) or "config"
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            allowed = _allowed_keys(err["loc"][:-1])
-            what = "config section" if len(err["loc"]) == 1 else "key"
-            msg = f"unknown {what}" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
-        elif err["type"] == "value_error":
-            msg = msg.removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}{_got(err.get('input'))}")
+        msg, shown = explain_error(err, err["loc"])
+        parts.append(f"{loc}: {msg}{shown}")
     return "; ".join(parts)
 
 
-def _allowed_keys(loc: tuple[Any, ...]) -> list[str]:
-    model: Any = EpisodeConfig
-    for part in loc:
-        field = model.model_fields.get(part) if isinstance(part, str) else None
-        ann = getattr(field, "annotation", None)
-        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
-            return []
-        model = ann
-    return list(model.model_fields)
+def explain_error(
+    err: Mapping[str, Any],
+    loc: Sequence[Any],
+    *,
+    model: type[BaseModel] | None = EpisodeConfig,
+    top: str = "config section",
+) -> tuple[str, str]:
+    """``(message, shown input)`` of one pydantic error at ``loc`` (a path inside
+    ``model``): an unknown key lists the allowed ones (``top`` names a first-level key)
+    and shows no input, a value error loses pydantic's prefix, other inputs are shown
+    as :func:`describe_input` allows. Shared by :class:`ConfigError` messages and the
+    service's 422 bodies."""
+    kind = err.get("type")
+    if kind == "extra_forbidden":
+        allowed = allowed_keys(model, loc[:-1])
+        what = top if len(loc) <= 1 else "key"
+        return f"unknown {what}" + (f"; allowed: {', '.join(allowed)}" if allowed else ""), ""
+    msg = str(err.get("msg", "invalid"))
+    if kind == "value_error":
+        msg = msg.removeprefix("Value error, ")
+    return msg, describe_input(err.get("input"))
 
 
-def _got(value: Any) -> str:
+def section_model(annotation: Any) -> type[BaseModel] | None:
+    """The model class a field's annotation names, or None for a plain value."""
+    ok = isinstance(annotation, type) and issubclass(annotation, BaseModel)
+    return annotation if ok else None
+
+
+def allowed_keys(model: type[BaseModel] | None, path: Sequence[Any]) -> list[str]:
+    """The field names of the (nested) section of ``model`` at ``path`` ([] if none)."""
+    for part in path:
+        field = model.model_fields.get(part) if model and isinstance(part, str) else None
+        model = section_model(getattr(field, "annotation", None))
+    return list(model.model_fields) if model is not None else []
+
+
+def describe_input(value: Any) -> str:
+    """`` (got VALUE)`` for a short scalar input, escaped to ASCII; containers give "",
+    long or unprintable values only their type (never echo raw input)."""
     if isinstance(value, dict | list | tuple) or value is None:
         return ""
     if isinstance(value, float) and not math.isfinite(value):
         return f" (got {value})"
-    text = repr(value)
+    if not isinstance(value, str | int | float | bool):
+        return f" (got a {type(value).__name__})"
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        return f" (got a {type(value).__name__})"
     if len(text) > 60:
         return f" (got a {type(value).__name__} of {len(text)} characters)"
     return f" (got {text.encode('ascii', 'backslashreplace').decode()})"

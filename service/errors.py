@@ -22,7 +22,6 @@ never echoed raw: short scalars are shown escaped, everything else is summarised
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -30,6 +29,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
+from anatomap.planner.config import explain_error, section_model
 from anatomap.planner.errors import AnatomapError, ScenarioNotFound
 from anatomap.service.jobstore import QueueFull
 
@@ -120,37 +120,10 @@ def _field(loc: list[str | int]) -> str:
     return ".".join(str(p) for p in parts) or "body"
 
 
-def _got(value: Any) -> str:
-    """A short, safe rendering of a scalar input; containers and long values summarised."""
-    if isinstance(value, dict | list | tuple) or value is None:
-        return ""
-    if isinstance(value, float) and not math.isfinite(value):
-        return f" (got {value})"
-    if not isinstance(value, str | int | float | bool):
-        return f" (got a {type(value).__name__})"
-    try:
-        text = repr(value)
-    except ValueError:  # an int too long to print
-        return f" (got a {type(value).__name__})"
-    if len(text) > 60:
-        return f" (got a {type(value).__name__} of {len(text)} characters)"
-    return f" (got {text.encode('ascii', 'backslashreplace').decode()})"
-
-
-def _allowed_keys(model: type[BaseModel] | None, path: list[str | int]) -> list[str]:
-    """The field names of the (nested) model at ``path`` of the request body."""
-    for part in path:
-        field = model.model_fields.get(part) if model and isinstance(part, str) else None
-        ann = getattr(field, "annotation", None)
-        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
-    return list(model.model_fields) if model is not None else []
-
-
 def _body_model(request: Request | None) -> type[BaseModel] | None:
     route = request.scope.get("route") if request is not None else None
     field = getattr(route, "body_field", None)
-    ann = getattr(getattr(field, "field_info", None), "annotation", None)
-    return ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    return section_model(getattr(getattr(field, "field_info", None), "annotation", None))
 
 
 def validation_body(
@@ -161,21 +134,15 @@ def validation_body(
     for err in errors[:_MAX_ERRORS]:
         loc = [_loc_part(p) for p in err.get("loc", ())]
         kind = str(err.get("type", "value_error"))
-        msg = safe_text(str(err.get("msg", "invalid")), 300)
-        got = _got(err.get("input"))
         if kind == "json_invalid":
             ctx = err.get("ctx") or {}
             where = f" at position {loc[1]}" if len(loc) > 1 else ""
             msg = f"not valid JSON: {safe_text(str(ctx.get('error', 'decode error')), 200)}{where}"
             loc, got = ["body"], ""
-        elif kind == "extra_forbidden":
-            path = loc[1:-1] if loc[:1] == ["body"] else []
-            allowed = _allowed_keys(body_model, path) if body_model is not None else []
-            what = "field" if len(path) == 0 else "key"
-            msg = f"unknown {what}" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
-            got = ""
-        elif kind == "value_error":
-            msg = msg.removeprefix("Value error, ")
+        else:
+            path = loc[1:] if loc[:1] == ["body"] else []
+            msg, got = explain_error(err, path, model=body_model, top="field")
+            msg = safe_text(msg, 300)
         field = _field(loc)
         entries.append({"loc": loc, "field": field, "type": kind, "msg": msg})
         lines.append(f"{field}: {msg}{got}")

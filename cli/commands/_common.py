@@ -29,7 +29,7 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 from pydantic import BaseModel
 
-from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.config import EpisodeConfig, section_model
 from anatomap.planner.errors import ConfigError
 
 __all__ = ["add_config_args", "config_from_args", "parse_set"]
@@ -107,7 +107,7 @@ def parse_set(item: str) -> tuple[list[str], Any]:
             )
         ann = field.annotation
         last = depth == len(keys) - 1
-        section = _model_of(ann)
+        section = section_model(ann)
         if section is not None:
             if last:
                 raise ConfigError(
@@ -119,10 +119,6 @@ def parse_set(item: str) -> tuple[list[str], Any]:
             path = ".".join(keys[: depth + 1])
             raise ConfigError(f"--set {_short(item)}: {path} is a value, not a section")
     return keys, _parse(ann, raw.strip())
-
-
-def _model_of(ann: Any) -> type[BaseModel] | None:
-    return ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
 
 
 def _unwrap(ann: Any) -> Any:

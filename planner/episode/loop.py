@@ -30,7 +30,7 @@ from anatomap.planner.errors import ConfigError
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
 from anatomap.planner.metrics import auprc
 from anatomap.planner.planning import PlanContext, Planner, make_planner
-from anatomap.planner.planning.base import GroundTruth
+from anatomap.planner.planning.base import GroundTruth, TruthPlanner
 from anatomap.planner.scenario import Scenario
 from anatomap.planner.sensing.world import World, build_world
 from anatomap.planner.stopping import hideable_points, map_stop_measures, prior_stop_measures
@@ -183,8 +183,7 @@ class Episode:
         self._t_start = time.perf_counter()
         # Prior values of the map-stop measures (every lattice point unobserved at μ = ½).
         self._stop_ref = prior_stop_measures(world.incidence, config.map.lattice_mm**3)
-        if getattr(planner, "uses_truth", False):
-            planner.bind_truth(self.ground_truth())  # type: ignore[attr-defined]
+        self.offer_truth(planner)
 
     def sense_start(self) -> None:
         """The first observation, at the start pose (Algorithm 1, line 7)."""
@@ -194,6 +193,12 @@ class Episode:
         self.timings["sensing_ms"] += (time.perf_counter() - t0) * 1e3
         if self.crossed_at is not None:
             self.stop_reason = "target"
+
+    def offer_truth(self, planner: Planner) -> None:
+        """Hand this episode's :meth:`ground_truth` to a planner that declares
+        ``uses_truth`` (the oracle); every other planner gets nothing."""
+        if isinstance(planner, TruthPlanner) and planner.uses_truth:
+            planner.bind_truth(self.ground_truth())
 
     def ground_truth(self) -> GroundTruth:
         """The truth channel for a planner that declares ``uses_truth`` (the oracle)."""

@@ -43,8 +43,7 @@ def planning_snapshot(
     goals: dict[str, int] = {}
     for m in methods:
         planner = make_planner(m, config)
-        if getattr(planner, "uses_truth", False):
-            planner.bind_truth(ep.ground_truth())  # type: ignore[attr-defined]
+        ep.offer_truth(planner)
         paths[m], goals[m] = planner.next_path(ctx, ep.current)
     return {
         "g": ep.g.copy(),

@@ -280,12 +280,11 @@ def run_evaluation(
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    figure_trial = next((t for t in trials if FIGURE_OCCUPANCY in t), None)
-    figure_occupancy = None
-    for t in trials:
+    figure_trial, figure_occupancy = None, None
+    for t in trials:  # one record carries it (see run_chunk); none keeps it in results.json
         occ = t.pop(FIGURE_OCCUPANCY, None)
-        if t is figure_trial:
-            figure_occupancy = np.asarray(occ, dtype=np.float64)
+        if occ is not None:
+            figure_trial, figure_occupancy = t, np.asarray(occ, dtype=np.float64)
     order = {m: k for k, m in enumerate(methods)}
     trials.sort(key=lambda t: (t["scenario"], t["start_index"], order[t["method"]]))
     doc: dict[str, Any] = {

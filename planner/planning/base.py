@@ -35,6 +35,7 @@ __all__ = [
     "PlanContext",
     "Planner",
     "PlannerFactory",
+    "TruthPlanner",
     "choose_goal",
     "edge_ei_integral",
     "gain_per_distance",
@@ -109,6 +110,16 @@ class Planner(Protocol):
         ...
 
 
+@runtime_checkable
+class TruthPlanner(Planner, Protocol):
+    """A planner that reads the ground truth (the oracle): the episode offers it a
+    :class:`GroundTruth` through :meth:`bind_truth` when ``uses_truth`` is True."""
+
+    uses_truth: bool
+
+    def bind_truth(self, truth: GroundTruth) -> None: ...
+
+
 #: Builds a planner for one episode from its configuration. Entry points of the
 #: ``anatomap.planners`` group name one (a class whose ``__init__`` takes the config
 #: qualifies).
@@ -145,7 +156,6 @@ class GoalPlanner:
     replan = True
 
     def __init__(self, config: EpisodeConfig) -> None:
-        self.config = config
         self.replan_mm: float | None = config.planner.replan_mm if self.replan else None
 
     def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
