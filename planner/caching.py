@@ -26,6 +26,7 @@ from typing import Generic, TypeVar
 
 __all__ = [
     "BALL_OFFSETS_CACHE_SIZE",
+    "EDGE_POSES_CACHE_SIZE",
     "SCENARIO_CACHE_SIZE",
     "WORLD_CACHE_SIZE",
     "BoundedCache",
@@ -38,6 +39,9 @@ WORLD_CACHE_SIZE = 3
 #: Integer ball offsets per (radius, lattice spacing) in
 #: :class:`anatomap.planner.geometry.cone.LatticeIndex` (a few kB to MB each).
 BALL_OFFSETS_CACHE_SIZE = 8
+#: Workspace edges whose interpolated sensing poses a world keeps (each entry is a few
+#: kB: the lattice and tumor ids seen from the poses along one edge).
+EDGE_POSES_CACHE_SIZE = 8192
 
 K = TypeVar("K", bound=Hashable)
 V = TypeVar("V")

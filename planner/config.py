@@ -32,6 +32,7 @@ from anatomap.planner.geometry.cone import Cone
 
 __all__ = [
     "METHODS",
+    "PRESETS",
     "BoustrophedonConfig",
     "EpisodeConfig",
     "GainHideableConfig",
@@ -47,6 +48,7 @@ __all__ = [
     "describe_input",
     "explain_error",
     "format_validation_error",
+    "preset",
     "section_model",
 ]
 
@@ -150,6 +152,15 @@ class MapConfig(_Section):
     )
     cg_rtol: float = Field(
         1e-4, gt=0.0, le=1.0, description="Relative residual at which CG stops (coupled)."
+    )
+    scope: Literal["local", "global"] = Field(
+        "local",
+        description="local: an update re-optimises only the weights of the hinges the new "
+        "data touch (plus halo rings), the cost following the data; global: every weight "
+        "(the original solver; the paper preset).",
+    )
+    halo: int = Field(
+        0, ge=0, le=4, description="Rings of grid neighbours a local update adds to its block."
     )
     repeat_observations: bool = Field(
         True,
@@ -371,6 +382,24 @@ class EpisodeConfig(_Section):
                 raise ConfigError(f"unknown config section {name!r}; expected {list(_SECTIONS)}")
             data[name] = _merge(data[name], dict(changes))
         return EpisodeConfig.from_dict(data)
+
+
+#: Named configurations (``--preset NAME``, ``preset(NAME)``): sections of changes
+#: applied to the defaults.
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # The first version's numbers (published tables, the phantom gate before issue 10):
+    # every weight of the map re-solved at each update.
+    "paper": {"map": {"scope": "global"}},
+}
+
+
+def preset(name: str, **sections: Any) -> EpisodeConfig:
+    """The configuration of preset ``name`` (see :data:`PRESETS`), with further
+    ``sections`` of changes as :meth:`EpisodeConfig.replace` takes them."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    cfg = EpisodeConfig().replace(**PRESETS[name])
+    return cfg.replace(**sections) if sections else cfg
 
 
 def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:

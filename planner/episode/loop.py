@@ -28,12 +28,13 @@ from numpy.typing import NDArray
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
+from anatomap.planner.mapping.information import unobserved_weights
 from anatomap.planner.metrics import auprc
 from anatomap.planner.planning import PlanContext, Planner, make_planner
 from anatomap.planner.planning.base import GroundTruth, TruthPlanner
 from anatomap.planner.scenario import Scenario
-from anatomap.planner.sensing.world import World, build_world
-from anatomap.planner.stopping import hideable_points, map_stop_measures, prior_stop_measures
+from anatomap.planner.sensing.world import SensingResult, World, build_world
+from anatomap.planner.stopping import hideable_points, prior_stop_measures
 
 __all__ = [
     "Episode",
@@ -66,6 +67,8 @@ class IterationRecord:
     search_ms: float
     sensing_ms: float
     new_points: int
+    #: Stop-rule and hideable measures (ms).
+    stop_ms: float = 0.0
     #: Expected tumor volume still unobserved on the lattice, Σ μ v_q (mm³; map stop rule).
     residual_mm3: float = float("nan")
     #: Largest expected newly observed tumor volume of one cone (mm³; map stop rule).
@@ -168,9 +171,20 @@ class Episode:
         self.curve: list[list[float]] = []
         self.crossed_at: float | None = None
         self.g = np.zeros(world.graph.n)
+        self._changed_points: NDArray[np.int64] | None = None
         self.ei = np.zeros(len(world.query_points_mm))
         self.occ = np.full(len(world.query_points_mm), 0.5)
+        self.std = np.zeros(len(world.query_points_mm))
         self.hideable: NDArray[np.bool_] | None = None
+        # Incremental evaluation: hinges whose weights changed since the map was last
+        # read (None: all of them), the incumbent of the last EI, and the map-stop
+        # measures' running state (unobserved weights, their cone sums).
+        self._stale: NDArray[np.int64] | None = None
+        self._best_f = float("nan")
+        self._stop_w: NDArray[np.float64] | None = None
+        self._stop_gain: NDArray[np.float64] | None = None
+        self._stop_observed = np.zeros(len(world.query_points_mm), dtype=bool)
+        self._stop_iter = 0
         self.records: list[IterationRecord] = []
         self.iteration = 0
         #: Why the episode ended ("" while it runs): target, map, stuck, length_budget,
@@ -178,7 +192,14 @@ class Episode:
         self.stop_reason = ""
         self.timings = {
             k: 0.0
-            for k in ("map_update_ms", "ei_ms", "vertex_values_ms", "search_ms", "sensing_ms")
+            for k in (
+                "map_update_ms",
+                "ei_ms",
+                "vertex_values_ms",
+                "stop_ms",
+                "search_ms",
+                "sensing_ms",
+            )
         }
         self._t_start = time.perf_counter()
         # Prior values of the map-stop measures (every lattice point unobserved at μ = ½).
@@ -234,7 +255,12 @@ class Episode:
     def sense(self, apexes: NDArray, axes: NDArray, arcs: NDArray) -> bool:
         """Sense at poses (with cumulative arc length each); True if the target was met."""
         undetected = np.flatnonzero(self.world.tumor_reachable & ~self.detected)
-        res = self.world.sense(apexes, axes, undetected)
+        return self.absorb(self.world.sense(apexes, axes, undetected), arcs)
+
+    def absorb(self, res: SensingResult, arcs: NDArray) -> bool:
+        """Record what the poses of ``res`` sensed (their cumulative arc lengths
+        ``arcs``): the observed lattice points and the detections, pose by pose; True
+        if the detection target was met (the oracle stop)."""
         seen = res.observed
         if not self.config.map.repeat_observations:
             seen = np.unique(seen)
@@ -265,17 +291,79 @@ class Episode:
         self.map.update(
             self.world.phi[ids], self.world.query_labels[ids], weights=counts.astype(np.float64)
         )
+        changed = self.map.last_block
+        if changed is None or self._stale is None or not np.isfinite(self._best_f):
+            self._stale = None
+        else:
+            self._stale = np.union1d(self._stale, changed)
         return int(counts.sum())
 
     def evaluate_ei(self) -> tuple[float, float]:
+        """The map's view now: occupancy, EI on the lattice, vertex values ``g``.
+
+        Incremental and exact: after a local map update only the query points whose
+        features reach a changed hinge are predicted again, EI is recomputed there (or
+        everywhere when the incumbent max changed), and ``g`` only for the vertices
+        whose cone holds a point whose EI changed. The arrays are new each time (a
+        planner may keep the previous ones). Returns (predict + EI ms, ``g`` ms).
+        """
         t0 = time.perf_counter()
-        p, std = self.map.predict(self.world.phi, self.world.phi_sq)
-        self.occ = p
-        self.ei = expected_improvement(p, std, float(p.max()), self.config.planner.xi)
+        w, xi = self.world, self.config.planner.xi
+        stale = self._stale
+        if stale is None:
+            p, std = self.map.predict(w.phi, w.phi_sq)
+            rows: NDArray[np.int64] | None = None
+        else:
+            rows = w.points_touching(stale)
+            p, std = self.occ.copy(), self.std.copy()
+            p[rows], std[rows] = self.map.predict(w.phi[rows], w.phi_sq[rows])
+        best = float(p.max())
+        self._changed_points = rows  # where the occupancy changed (None: anywhere)
+        if rows is None or best != self._best_f:
+            ei = expected_improvement(p, std, best, xi)
+            rows = None
+        else:
+            ei = self.ei.copy()
+            ei[rows] = expected_improvement(p[rows], std[rows], best, xi)
+        self.occ, self.std, self.ei, self._best_f = p, std, ei, best
+        self._stale = np.zeros(0, dtype=np.int64)
         t1 = time.perf_counter()
-        self.g = vertex_values(self.world.incidence, self.ei)
+        if rows is None:
+            self.g = vertex_values(w.incidence, ei)
+        else:
+            verts = w.vertices_seeing(rows)
+            g = self.g.copy()
+            g[verts] = vertex_values(w.incidence[verts], ei)
+            self.g = g
         t2 = time.perf_counter()
         return (t1 - t0) * 1e3, (t2 - t1) * 1e3
+
+    def stop_measures(self) -> tuple[float, float]:
+        """:func:`~anatomap.planner.stopping.map_stop_measures` of the map now, kept up
+        to date incrementally: only the lattice points whose occupancy changed or that
+        were observed since the last call change the cone sums (re-summed in full
+        every 32 calls so rounding cannot drift)."""
+        w = self.world
+        vq = self.config.map.lattice_mm**3
+        rows = self._changed_points
+        self._stop_iter += 1
+        new_w = unobserved_weights(self.occ, self.observed, vq)
+        if (
+            self._stop_w is None
+            or self._stop_gain is None
+            or rows is None
+            or (self._stop_iter % 32 == 0)
+        ):
+            gain = np.asarray(w.incidence @ new_w).ravel()
+        else:
+            newly = np.flatnonzero(self.observed & ~self._stop_observed)
+            changed = np.union1d(rows, newly)
+            delta = new_w[changed] - self._stop_w[changed]
+            nz = delta != 0
+            gain = self._stop_gain + np.asarray(w.incidence_csc[:, changed[nz]] @ delta[nz]).ravel()
+        self._stop_w, self._stop_gain = new_w, gain
+        self._stop_observed = self.observed.copy()
+        return float(new_w.sum()), float(gain.max()) if len(gain) else 0.0
 
     def execute(self, path: list[int], budget_mm: float) -> tuple[list[int], bool]:
         """Move along ``path`` sensing every step; stop after ``budget_mm`` (at a vertex),
@@ -289,11 +377,9 @@ class Episode:
             seg = float(np.linalg.norm(b - a))
             n = max(1, int(np.ceil(seg / step - 1e-9)))
             t = np.arange(1, n + 1) / n
-            apexes = a + t[:, None] * (b - a)
-            axes = (1 - t)[:, None] * w.normals[u] + t[:, None] * w.normals[v]
-            axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+            res, apexes = w.sense_edge(u, v, n, self.detected)
             arcs = self.length_mm + t * seg
-            met = self.sense(apexes, axes, arcs)
+            met = self.absorb(res, arcs)
             if met:
                 k = int(np.searchsorted(arcs, self.crossed_at or arcs[-1]))
                 frac = t[min(k, n - 1)]
@@ -328,12 +414,12 @@ class Episode:
         n_new = self.update_map()
         t_map = (time.perf_counter() - t0) * 1e3
         t_ei, t_vv = self.evaluate_ei()
-        residual, best_cone = map_stop_measures(
-            world.incidence, self.occ, self.observed, config.map.lattice_mm**3
-        )
+        t0 = time.perf_counter()
+        residual, best_cone = self.stop_measures()
         self.hideable = hideable_points(world.geometry, self.observed, stop.min_tumor_radius_mm)
         hide = float(self.hideable.sum())
         hide_frac = hide / max(1, len(self.observed))
+        t_stop = (time.perf_counter() - t0) * 1e3
         ref = self._stop_ref
         if stop.rule == "map" and stop.map_says_done(
             residual / ref[0], best_cone / ref[1], hide_frac
@@ -365,6 +451,7 @@ class Episode:
             search_ms=t_search,
             sensing_ms=t_sense,
             new_points=n_new,
+            stop_ms=t_stop,
             residual_mm3=residual,
             best_cone_mm3=best_cone,
             hideable_mm3=hide * config.map.lattice_mm**3,

@@ -167,6 +167,8 @@ def trial_record(result: EpisodeResult, start_index: int) -> dict[str, Any]:
                 "ei_ms": r.ei_ms,
                 "vertex_values_ms": r.vertex_values_ms,
                 "search_ms": r.search_ms,
+                "stop_ms": r.stop_ms,
+                "sensing_ms": r.sensing_ms,
                 "residual_mm3": r.residual_mm3,
                 "best_cone_mm3": r.best_cone_mm3,
                 "hideable_mm3": r.hideable_mm3,

@@ -13,6 +13,8 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.special import ndtr
 
+from anatomap.planner.kernels import csr_row_max
+
 __all__ = ["ExpectedImprovement", "expected_improvement", "vertex_values"]
 
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
@@ -59,11 +61,4 @@ def vertex_values(incidence: sparse.csr_matrix, ei: NDArray[np.floating]) -> NDA
     incidence : (N, Q) csr bool — which query points lie in each vertex's cone.
     ei : (Q,) float — EI at the query points.
     """
-    n = incidence.shape[0]
-    out = np.zeros(n)
-    indptr = incidence.indptr
-    nonempty = np.flatnonzero(np.diff(indptr) > 0)
-    if len(nonempty):
-        vals = np.asarray(ei, dtype=np.float64)[incidence.indices]
-        out[nonempty] = np.maximum.reduceat(vals, indptr[nonempty])
-    return out
+    return csr_row_max(incidence.indptr, incidence.indices, ei)

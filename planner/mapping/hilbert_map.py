@@ -6,7 +6,7 @@ to zero beyond ``truncate · ℓ`` (sparse features). The weights have a Gaussia
 posterior ``N(μ, P⁻¹)`` learned by variational EM with the Jaakkola–Jordan bound; each
 update's posterior is the next update's prior.
 
-Two updates are implemented:
+Two updates are implemented (``map.update``):
 
 ``coupled``
     The precision ``P`` is kept as a sparse matrix (hinges couple only through data
@@ -16,6 +16,24 @@ Two updates are implemented:
     The published fast variant: every weight is updated as if it alone explained the
     data (diagonal precision). Cheap, but overlapping hinges each absorb the same
     evidence, so the summed logit is over-counted.
+
+Either update has a *scope* (``map.scope``):
+
+``local`` (default)
+    Each update re-optimises only the weights of the hinges the new data touch (their
+    features are non-zero at a new point), plus ``map.halo`` rings of grid neighbours;
+    every other weight keeps its value. This is block-coordinate variational inference:
+    the touched block's mean solves ``P_AA δ = Φ_Aᵀ(w(y − ½)) − ΔP_AA μ₀_A`` exactly as
+    the global system would with the rest held fixed, so the cost follows the new
+    data, not the map. Weights re-enter the optimisation whenever new data touch them.
+``global``
+    All weights are re-solved (the mean of the whole sparse system by CG): the
+    original implementation, kept for the ``paper`` preset and for comparison.
+
+The local update tracks the information vector ``η = Pμ`` additively
+(``η += Φᵀ w(y − ½)``) and stops CG at the absolute residual ``cg_rtol · ‖η‖``, the
+global update's criterion (``cg_rtol · ‖P₀μ₀ + Φᵀ w(y − ½)‖``, the same vector when the
+previous solve was exact).
 
 Predictive variance of the logit, ``s² = φᵀ P⁻¹ φ``, is approximated with the diagonal
 of the precision, ``s² ≈ Σ_j φ_j² / P_jj`` (exact for the diagonal update, a lower bound
@@ -30,12 +48,48 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import sparse
+from scipy import ndimage, sparse
 from scipy.sparse.linalg import cg
 
 from anatomap.planner.config import MapConfig
 
 __all__ = ["HilbertMap", "hinge_lattice"]
+
+#: The 26-neighbourhood of the hinge grid (one halo ring).
+_CUBE = ndimage.generate_binary_structure(3, 3)
+
+
+def _pcg(
+    a: sparse.csr_matrix,
+    b: NDArray[np.float64],
+    x: NDArray[np.float64],
+    m_inv: NDArray[np.float64],
+    atol: float,
+    maxiter: int,
+) -> NDArray[np.float64]:
+    """Jacobi-preconditioned conjugate gradients for SPD ``a``, from ``x``, until
+    ``‖b − a x‖ ≤ atol`` (a lean loop: the local blocks are small, so scipy's
+    per-iteration overhead would dominate)."""
+    x = x.copy()
+    r = b - a @ x
+    if float(r @ r) <= atol * atol:
+        return x
+    z = m_inv * r
+    p = z.copy()
+    rz = float(r @ z)
+    for _ in range(maxiter):
+        ap = a @ p
+        alpha = rz / float(p @ ap)
+        x += alpha * p
+        r -= alpha * ap
+        if float(r @ r) <= atol * atol:
+            break
+        z = m_inv * r
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x
 
 
 def hinge_lattice(
@@ -89,8 +143,12 @@ class HilbertMap:
         p0 = 1.0 / self.config.prior_variance
         self.precision: sparse.csr_matrix = sparse.identity(m, format="csr") * p0
         self._diag = np.full(m, p0)
+        self._eta = np.zeros(m)
+        self._slot = np.full(m, -1, dtype=np.int64)  # hinge -> position in a local block
         self.n_updates = 0
         self.n_points_seen = 0
+        #: Hinges whose weights changed in the last update (None: possibly all).
+        self.last_block: NDArray[np.int64] | None = None
 
     # ------------------------------------------------------------------ features
     def features(self, points_mm: NDArray[np.floating]) -> sparse.csr_matrix:
@@ -137,9 +195,21 @@ class HilbertMap:
         ``weights`` (n,) counts repeated observations: weight k is exactly k copies.
         """
         if phi.shape[0] == 0:
+            self.last_block = np.zeros(0, dtype=np.int64)
             return
         y = np.asarray(labels, dtype=np.float64)
         wts = np.ones(len(y)) if weights is None else np.asarray(weights, dtype=np.float64)
+        if self.config.scope == "local":
+            self._update_local(phi.tocsr(), y, wts)
+        else:
+            self._update_global(phi, y, wts)
+            self.last_block = None
+        self.n_updates += 1
+        self.n_points_seen += int(wts.sum())
+
+    def _update_global(
+        self, phi: sparse.csr_matrix, y: NDArray[np.float64], wts: NDArray[np.float64]
+    ) -> None:
         rhs_data = phi.T @ (wts * (y - 0.5))
         p0 = self.precision
         b0 = p0 @ self.mean
@@ -166,8 +236,75 @@ class HilbertMap:
                 self._diag = diag
                 self.precision = prec
         self.mean = np.asarray(mean, dtype=np.float64)
-        self.n_updates += 1
-        self.n_points_seen += int(wts.sum())
+        self._eta += np.asarray(rhs_data).ravel()
+
+    def touched_block(self, phi: sparse.csr_matrix) -> NDArray[np.int64]:
+        """Hinges a local update of ``phi`` re-optimises: those with a non-zero feature
+        at some new point, grown by ``map.halo`` rings of grid neighbours (sorted)."""
+        touched = np.zeros(self.n_hinges, dtype=bool)
+        touched[phi.indices] = True
+        if self.config.halo > 0:
+            grid = touched.reshape(self.config.hinges)
+            grid = ndimage.binary_dilation(grid, _CUBE, iterations=self.config.halo)
+            touched = grid.ravel()
+        return np.flatnonzero(touched)
+
+    def _update_local(
+        self, phi: sparse.csr_matrix, y: NDArray[np.float64], wts: NDArray[np.float64]
+    ) -> None:
+        block = self.touched_block(phi)
+        self.last_block = block
+        k = len(block)
+        slot = self._slot
+        slot[block] = np.arange(k)
+        # The new rows in block coordinates (their columns all lie in the block).
+        n = phi.shape[0]
+        phi_b = sparse.csr_matrix((phi.data, slot[phi.indices], phi.indptr), shape=(n, k))
+        slot[block] = -1
+        phi_bt = phi_b.T.tocsr()
+        phi_b_sq = sparse.csr_matrix((phi_b.data**2, phi_b.indices, phi_b.indptr), shape=(n, k))
+        per_row = np.diff(phi_b.indptr)
+        prior_block = self.precision[block][:, block].tocsr()
+        mu0 = self.mean[block]
+        rhs = np.asarray(phi_bt @ (wts * (y - 0.5))).ravel()
+        self._eta[block] += rhs
+        atol = self.config.cg_rtol * float(np.linalg.norm(self._eta))
+        diag = self._diag[block]
+        delta = np.zeros(k)
+        gain = None
+        for _ in range(self.config.em_iterations):
+            mu = mu0 + delta
+            a = phi_b @ mu
+            s2 = phi_b_sq @ (1.0 / diag)
+            lam2 = 2.0 * wts * _lam(np.sqrt(s2 + a * a))
+            if self.config.update == "diagonal":
+                diag = self._diag[block] + phi_b_sq.T @ lam2
+                delta = (rhs - (diag - self._diag[block]) * mu0) / diag
+                continue
+            scaled = sparse.csr_matrix(
+                (phi_b.data * np.repeat(lam2, per_row), phi_b.indices, phi_b.indptr),
+                shape=phi_b.shape,
+            )
+            gain = (phi_bt @ scaled).tocsr()
+            system = (prior_block + gain).tocsr()
+            diag = system.diagonal()
+            delta = _pcg(system, rhs - gain @ mu0, delta, 1.0 / diag, atol, 500)
+        self.mean[block] = mu0 + delta
+        if self.config.update == "diagonal":
+            full = self._diag.copy()
+            full[block] = diag
+            self._diag = full
+            self.precision = sparse.diags(full, format="csr")
+            return
+        assert gain is not None
+        g = gain.tocoo()
+        embedded = sparse.csr_matrix(
+            (g.data, (block[g.row], block[g.col])), shape=(self.n_hinges, self.n_hinges)
+        )
+        self.precision = (self.precision + embedded).tocsr()
+        full = self._diag.copy()
+        full[block] = diag
+        self._diag = full
 
     # ------------------------------------------------------------------ predict
     def logit_moments(

@@ -97,8 +97,15 @@ def path_new_volume(
 def cone_union(
     incidence: sparse.csr_matrix, rows: list[int] | NDArray[np.int64]
 ) -> NDArray[np.int64]:
-    """Lattice points inside any of the cones of vertices ``rows`` (sorted, unique)."""
+    """Lattice points inside any of the cones of vertices ``rows`` (sorted, unique).
+
+    A mark over the lattice instead of sorting the concatenated rows (as ``np.unique``
+    would): the same sorted ids, in time linear in the rows' points plus the lattice.
+    """
     ip = incidence.indptr
     if len(rows) == 0:
         return np.zeros(0, dtype=np.int64)
-    return np.unique(np.concatenate([incidence.indices[ip[r] : ip[r + 1]] for r in rows]))
+    mark = np.zeros(incidence.shape[1], dtype=bool)
+    for r in rows:
+        mark[incidence.indices[ip[r] : ip[r + 1]]] = True
+    return np.flatnonzero(mark)

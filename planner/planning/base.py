@@ -185,7 +185,7 @@ def gain_per_distance(
     Vertices that are unreachable, have no gain, or are the current one score -1.
     """
     dist, pred = csgraph.dijkstra(
-        world.graph.matrix(world.edge_lengths_mm),
+        world.distance_matrix,
         directed=True,
         indices=current,
         return_predecessors=True,

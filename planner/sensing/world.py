@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from anatomap.planner.caching import WORLD_CACHE_SIZE, BoundedCache
+from anatomap.planner.caching import EDGE_POSES_CACHE_SIZE, WORLD_CACHE_SIZE, BoundedCache
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.geometry.cone import Cone, LatticeIndex
 from anatomap.planner.geometry.points import lattice_points
@@ -70,7 +70,8 @@ class SensingGeometry:
     cone : Cone — the sensor.
     lattice : LatticeIndex — world lattice → query point id (−1: not a query point).
     query_points_mm : (Q, 3) float64 — lattice points inside the organ, in some cone.
-    incidence : (N, Q) csr bool — lattice points inside each vertex's cone.
+    incidence : (N, Q) csr float64 of ones — lattice points inside each vertex's cone
+        (float, so ``incidence @ weights`` sums without converting the matrix each call).
     """
 
     def __init__(
@@ -93,6 +94,7 @@ class SensingGeometry:
         self.query_points_mm = query_points_mm
         self.incidence = incidence
         self._incidence_csc: sparse.csc_matrix | None = None
+        self._distance_matrix: sparse.csr_matrix | None = None
         self._lock = threading.Lock()
 
     @property
@@ -102,6 +104,15 @@ class SensingGeometry:
             if self._incidence_csc is None:
                 self._incidence_csc = self.incidence.tocsc()
             return self._incidence_csc
+
+    @property
+    def distance_matrix(self) -> sparse.csr_matrix:
+        """The workspace graph weighted by edge length (mm), for shortest-path searches
+        (built once; treat as read-only)."""
+        with self._lock:
+            if self._distance_matrix is None:
+                self._distance_matrix = self.graph.matrix(self.edge_lengths_mm)
+            return self._distance_matrix
 
 
 class World:
@@ -134,7 +145,7 @@ class World:
         keep = np.flatnonzero(reach)
         remap = np.full(int(organ.sum()), -1, dtype=np.int64)
         remap[keep] = np.arange(len(keep))
-        inc = inc[:, keep].tocsr()
+        inc = inc[:, keep].tocsr().astype(np.float64)
         inc.sort_indices()
         ids[organ] = remap
         query_points: NDArray[np.float64] = lat[organ][keep]
@@ -175,7 +186,12 @@ class World:
         self.phi: sparse.csr_matrix = probe.features(self.query_points_mm)
         self.phi_sq: sparse.csr_matrix = self.phi.multiply(self.phi).tocsr()
         self._eval_phi: sparse.csr_matrix | None = None
+        self._phi_csc: sparse.csc_matrix | None = None
         self._lock = threading.Lock()
+        # Lattice and tumor ids seen from the poses along an edge (see sense_edge).
+        self._edge_poses: BoundedCache[tuple[int, int, int], _EdgePoses] = BoundedCache(
+            EDGE_POSES_CACHE_SIZE
+        )
 
     # ------------------------------------------------------------------ helpers
     def new_map(self) -> HilbertMap:
@@ -192,6 +208,71 @@ class World:
     @property
     def incidence_csc(self) -> sparse.csc_matrix:
         return self.geometry.incidence_csc
+
+    @property
+    def phi_csc(self) -> sparse.csc_matrix:
+        """The lattice features by hinge (column slices: which points a hinge reaches)."""
+        with self._lock:
+            if self._phi_csc is None:
+                self._phi_csc = self.phi.tocsc()
+            return self._phi_csc
+
+    def points_touching(self, hinges: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Query points whose features are non-zero at some of ``hinges`` (sorted): the
+        points whose prediction changes when only those hinges' weights change."""
+        csc = self.phi_csc
+        mark = np.zeros(len(self.query_points_mm), dtype=bool)
+        starts, ends = csc.indptr[hinges], csc.indptr[np.asarray(hinges) + 1]
+        mark[csc.indices[_ranges(starts, ends)]] = True
+        return np.flatnonzero(mark)
+
+    def vertices_seeing(self, points: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Vertices whose cone contains some of the query ``points`` (sorted)."""
+        csc = self.incidence_csc
+        mark = np.zeros(self.graph.n, dtype=bool)
+        starts, ends = csc.indptr[points], csc.indptr[np.asarray(points) + 1]
+        mark[csc.indices[_ranges(starts, ends)]] = True
+        return np.flatnonzero(mark)
+
+    def edge_poses(self, u: int, v: int, n: int) -> _EdgePoses:
+        """The ``n`` poses ``t = 1/n … 1`` travelling edge ``u → v`` (apex and axis
+        interpolated exactly as the loop interpolates them) and what each sees: the
+        lattice ids in its cone and the reachable tumor points in it. Computed once
+        per directed edge and step count (cached), so sensing along an edge the probe
+        has travelled before is a lookup."""
+        return self._edge_poses.get_or_create((u, v, n), lambda: self._make_edge(u, v, n))
+
+    def _make_edge(self, u: int, v: int, n: int) -> _EdgePoses:
+        a, b = self.positions_mm[u], self.positions_mm[v]
+        t = np.arange(1, n + 1) / n
+        apexes = a + t[:, None] * (b - a)
+        axes = (1 - t)[:, None] * self.normals[u] + t[:, None] * self.normals[v]
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        pose, ids = self.lattice.cone_points(self.cone, apexes, axes)
+        bounds = np.searchsorted(pose, np.arange(n + 1))
+        lattice_ids = [ids[bounds[k] : bounds[k + 1]] for k in range(n)]
+        reach = np.flatnonzero(self.tumor_reachable)
+        tumor_ids = [
+            reach[self.cone.contains(apexes[k], axes[k], self.tumor_points_mm[reach])]
+            for k in range(n)
+        ]
+        return _EdgePoses(apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids)
+
+    def sense_edge(
+        self, u: int, v: int, n: int, detected: NDArray[np.bool_]
+    ) -> tuple[SensingResult, NDArray[np.float64]]:
+        """Sense at the ``n`` poses ``t = 1/n … 1`` travelling from ``u`` to ``v``:
+        what :meth:`sense` returns at those poses, from the edge cache. ``detected``
+        marks the tumor points already detected (not reported again). Returns the
+        result and the poses' apexes (n, 3)."""
+        poses = self.edge_poses(u, v, n)
+        new = detected.copy()
+        hits: list[NDArray[np.int64]] = []
+        for ids in poses.tumor_ids:
+            ids = ids[~new[ids]]
+            new[ids] = True
+            hits.append(ids)
+        return SensingResult(observed=poses.observed, tumor_hits=hits), poses.apexes
 
     def sense(
         self,
@@ -214,6 +295,28 @@ class World:
             else:
                 hits.append(np.zeros(0, np.int64))
         return SensingResult(observed=ids, tumor_hits=hits)
+
+
+@dataclass(frozen=True)
+class _EdgePoses:
+    """The sensing poses along one directed edge and what each one sees."""
+
+    apexes: NDArray[np.float64]
+    #: The lattice ids of every pose, concatenated in pose order (as :meth:`World.sense`).
+    observed: NDArray[np.int64]
+    lattice_ids: list[NDArray[np.int64]]
+    tumor_ids: list[NDArray[np.int64]]
+
+
+def _ranges(starts: NDArray[np.int64], ends: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The concatenated integer ranges ``[s, e)`` (vectorised ``np.r_``)."""
+    starts = np.asarray(starts, dtype=np.int64)
+    lengths = np.asarray(ends, dtype=np.int64) - starts
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    return np.arange(total, dtype=np.int64) + offsets
 
 
 _WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)

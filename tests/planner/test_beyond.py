@@ -213,11 +213,13 @@ def _fork_world():
     edges = np.array([[0, 1], [0, 2], [2, 3], [0, 3]])
     lengths = np.linalg.norm(pos[edges[:, 0]] - pos[edges[:, 1]], axis=1)
     inc = sparse.identity(4, dtype=bool, format="csr")
+    graph = Graph(4, edges)
     world = SimpleNamespace(
         positions_mm=pos,
         edges=edges,
         edge_lengths_mm=lengths,
-        graph=Graph(4, edges),
+        graph=graph,
+        distance_matrix=graph.matrix(lengths),
         incidence=inc,
         incidence_csc=inc.tocsc(),
     )
