@@ -34,12 +34,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--baseline", metavar="FILE", help="results.json to gate against")
+    p.add_argument(
+        "--baseline",
+        metavar="FILE",
+        help="gate against this baseline (written by --write-baseline) or results.json: "
+        "paired length ratio now/baseline and its 95%% CI per method; exit 1 on a regression",
+    )
     p.add_argument(
         "--tolerance",
         type=float,
         default=0.1,
-        help="allowed relative regression of mean arc length and AUPRC (default 0.1)",
+        help="allowed relative regression of the paired length ratio and of AUPRC (default 0.1)",
+    )
+    p.add_argument(
+        "--write-baseline",
+        metavar="FILE",
+        help="also write the regression-gate baseline of this run to FILE (config, summary "
+        "and per trial: method, scenario, start_index, seed, reached, arc_length_mm, auprc)",
     )
     add_config_args(p)
     p.set_defaults(func=run)
@@ -50,10 +61,12 @@ def run(args: argparse.Namespace) -> int:
     from anatomap.planner.evaluation import (
         StoredSource,
         SyntheticSource,
+        baseline_document,
         compare_to_baseline,
         make_executor,
         parse_methods,
         run_evaluation,
+        write_json_atomic,
     )
     from anatomap.planner.evaluation.report import format_summary
     from anatomap.planner.scenario import list_scenarios, scenario_dir
@@ -82,8 +95,15 @@ def run(args: argparse.Namespace) -> int:
     if args.baseline:
         try:
             baseline = json.loads(Path(args.baseline).read_text())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"--baseline {args.baseline}: cannot read ({exc})") from exc
+        except OSError as exc:
+            raise ConfigError(f"--baseline {args.baseline}: cannot read ({exc.strerror})") from exc
+        except ValueError as exc:
+            raise ConfigError(f"--baseline {args.baseline}: not valid JSON ({exc})") from exc
+        if not isinstance(baseline, dict) or not isinstance(baseline.get("trials"), list):
+            raise ConfigError(
+                f"--baseline {args.baseline}: not a baseline or results.json (no 'trials' "
+                "list); write one with --write-baseline"
+            )
     executor = make_executor(args.workers, args.scheduler)
     try:
         doc = run_evaluation(
@@ -103,11 +123,21 @@ def run(args: argparse.Namespace) -> int:
             executor.shutdown()
     print(format_summary(doc))
     print(f"results in {Path(args.out).resolve()}")
+    if args.write_baseline:
+        write_json_atomic(args.write_baseline, baseline_document(doc))
+        print(f"baseline written to {Path(args.write_baseline).resolve()}")
     if baseline is not None:
-        problems = compare_to_baseline(doc, baseline, args.tolerance)
-        if problems:
+        gate = compare_to_baseline(
+            doc, baseline, args.tolerance, name=f"--baseline {args.baseline}"
+        )
+        print(f"regression gate against {args.baseline} (tolerance {args.tolerance:g}):")
+        for key, old, new in gate.config_differences:
+            print(f"  config differs: {key}: baseline {old!r}, now {new!r}")
+        for line in gate.lines:
+            print("  " + line)
+        if not gate.ok:
             print("regression gate FAILED:", file=sys.stderr)
-            for line in problems:
+            for line in gate.problems:
                 print("  " + line, file=sys.stderr)
             return 1
         print(f"regression gate passed (tolerance {args.tolerance:g})")

@@ -2,9 +2,11 @@
 figures (:mod:`.report`) and the grid search (:mod:`.tuning`)."""
 
 from anatomap.planner.evaluation.sweep import (
+    GateReport,
     ScenarioSource,
     StoredSource,
     SyntheticSource,
+    baseline_document,
     compare_to_baseline,
     make_executor,
     parse_methods,
@@ -17,9 +19,11 @@ from anatomap.planner.evaluation.sweep import (
 )
 
 __all__ = [
+    "GateReport",
     "ScenarioSource",
     "StoredSource",
     "SyntheticSource",
+    "baseline_document",
     "compare_to_baseline",
     "make_executor",
     "parse_methods",

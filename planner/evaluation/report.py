@@ -1,6 +1,7 @@
 """Reports of an evaluation: ``summary.md`` and the paper's figures as PNG.
 
-- ``arc_length.png`` — mean ± std arc length to the detection target per method (Fig. 4);
+- ``arc_length.png`` — median arc length to the detection target per method with IQR
+  whiskers, over reached trials only (Fig. 4);
 - ``planning_iteration.png`` — one planning iteration of each method over the vertex
   values (EI) heat map, from the same map state (Fig. 3);
 - ``occupancy.png`` — the final map of one ``ours`` trial projected top-down and
@@ -19,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.evaluation.stats import N_RESAMPLES
 from anatomap.planner.storage import atomic_path, atomic_write_text
 
 if TYPE_CHECKING:
@@ -40,40 +42,108 @@ def _fmt(x: float, digits: int = 1) -> str:
     return "—" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
 
+def _cm(x: float) -> str:
+    return _fmt(x / 10 if x is not None and math.isfinite(x) else math.nan)
+
+
+def _ratio(p: dict[str, Any] | None) -> str:
+    """``0.82 [0.75, 0.90]`` (ratio of sums with its 95 % CI), ``—`` without pairs."""
+    if not p or not math.isfinite(p["ratio"]):
+        return "—"
+    ci = (
+        f" [{p['ci_low']:.2f}, {p['ci_high']:.2f}]"
+        if math.isfinite(p["ci_low"]) and math.isfinite(p["ci_high"])
+        else " [—]"
+    )
+    return f"{p['ratio']:.2f}{ci}"
+
+
+def _wlt(p: dict[str, Any] | None) -> str:
+    return "—" if not p else f"{p['wins']}/{p['losses']}/{p['ties']}"
+
+
 def format_summary(doc: dict[str, Any]) -> str:
-    """The per-method table as Markdown (arc length in cm, as the paper reports it)."""
+    """The per-method table as Markdown (arc length in cm, as the paper reports it).
+
+    Lengths are over reached trials only; unreached trials are listed after the table
+    with their stop reasons. Ratios are paired ratios of sums with bootstrap 95 % CIs
+    (:mod:`anatomap.planner.evaluation.stats`).
+    """
     summary = doc["summary"]
     cfg = doc["config"]
+    suite = f"suite `{cfg['suite']}`: " if cfg.get("suite") else ""
     lines = [
         "# anatomap evaluation",
         "",
-        f"{len(cfg['scenarios'])} scenario(s) × {cfg['starts']} start(s), seed {cfg['seed']}; "
-        f"stop rule `{cfg['episode']['stop']['rule']}` at "
+        f"{suite}{len(cfg['scenarios'])} scenario(s) × {cfg['starts']} start(s), seed "
+        f"{cfg['seed']}; stop rule `{cfg['episode']['stop']['rule']}` at "
         f"{cfg['episode']['stop']['detection_target']:.0%} detection; "
         f"λ = {cfg['episode']['planner']['lam']:g}, replan every "
         f"{cfg['episode']['planner']['replan_mm']:g} mm. "
         f"Wall time {doc.get('wall_seconds', 0):.0f} s.",
         "",
-        "| method | reached | arc length (cm) | ratio to ours | ratio to oracle | AUPRC | "
-        "positive rate | median iteration (ms) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | reached | arc length mean (cm) | median [IQR] (cm) | ratio to ours [95% CI] | "
+        "W/L/T vs ours | ratio to oracle [95% CI] | AUPRC [95% CI] | ΔAUPRC vs ours [95% CI] | "
+        "median iteration (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m, r in summary.items():
-        lines.append(
-            f"| {m} | {r['reached']}/{r['trials']} | "
-            f"{_fmt(r['arc_length_mm_mean'] / 10)} ± {_fmt(r['arc_length_mm_std'] / 10)} | "
-            f"{_fmt(r['ratio_to_ours'], 2)} | {_fmt(r['ratio_to_oracle'], 2)} | "
-            f"{_fmt(r['auprc_mean'], 3)} ± {_fmt(r['auprc_std'], 3)} | "
-            f"{_fmt(r['positive_rate_mean'], 4)} | {_fmt(r['median_iteration_ms'], 1)} |"
+        arc, au = r["arc_length_mm"], r["auprc"]
+        ours, oracle = r["paired"].get("ours"), r["paired"].get("oracle")
+        d_au = (
+            "—"
+            if not ours or not math.isfinite(ours["auprc_diff"])
+            else f"{ours['auprc_diff']:+.3f} [{_fmt(ours['auprc_diff_ci_low'], 3)}, "
+            f"{_fmt(ours['auprc_diff_ci_high'], 3)}]"
         )
+        lines.append(
+            f"| {m} | {r['reached']}/{r['trials']} | {_cm(arc['mean'])} | "
+            f"{_cm(arc['median'])} [{_cm(arc['q1'])}–{_cm(arc['q3'])}] | "
+            f"{_ratio(ours)} | {_wlt(ours)} | {_ratio(oracle)} | "
+            f"{_fmt(au['mean'], 3)} [{_fmt(au['ci_low'], 3)}, {_fmt(au['ci_high'], 3)}] | "
+            f"{d_au} | {_fmt(r['median_iteration_ms'], 1)} |"
+        )
+    separated = [
+        f"{m} is {r['separated_from_reference']}"
+        for m, r in summary.items()
+        if m != "ours" and r["separated_from_reference"] != "not separated"
+    ]
+    positive_rate = next(iter(summary.values()))["positive_rate_mean"] if summary else math.nan
+    if "ours" in summary:
+        lines += [
+            "",
+            "Separated from `ours` (95 % CI of the paired ratio wholly below or above 1): "
+            + ("; ".join(separated) + "." if separated else "none."),
+        ]
     lines += [
         "",
-        "Arc length: path length until the detection target was crossed (trials that did "
-        "not reach it count with the length they travelled, a lower bound; see `reached`). "
-        "AUPRC: average precision of the final map over the evaluation points; the "
-        "positive rate is the AUPRC of a random classifier.",
+        "Arc length: path length until the detection target was crossed, over the trials "
+        "that reached it (n in `reached`); unreached trials are listed below, never "
+        "averaged in. Ratio: Σ arc length(method) / Σ arc length(reference) over the trials "
+        "both reached (< 1: the method is shorter), with a paired bootstrap 95 % CI (BCa, "
+        f"{N_RESAMPLES:,} resamples). W/L/T: trials where the method was shorter / longer / "
+        "within 1e-6 mm. AUPRC: average precision of the final map over the evaluation "
+        "points, over every trial (a random classifier scores the positive rate, "
+        f"{_fmt(positive_rate, 4)} on average); ΔAUPRC: paired mean difference to `ours`.",
+        "",
+        "## Unreached trials",
         "",
     ]
+    unreached = [(m, u) for m, r in summary.items() for u in r["unreached"]]
+    if not unreached:
+        lines.append("None: every trial reached the detection target.")
+    else:
+        lines += [
+            "| method | scenario | start | seed | stop reason | detection | travelled (cm) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for m, u in unreached:
+            lines.append(
+                f"| {m} | {u['scenario']} | {u['start_index']} | {u['seed']} | "
+                f"{u['stop_reason']} | {_fmt(u['detection_fraction'] * 100, 1)} % | "
+                f"{_cm(u['total_length_mm'])} |"
+            )
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -128,12 +198,29 @@ def _arc_length_bars(out: Path, doc: dict[str, Any]) -> Path:
     plt = _plt()
     summary = doc["summary"]
     names = list(summary)
-    means = [summary[m]["arc_length_mm_mean"] / 10 for m in names]
-    stds = [summary[m]["arc_length_mm_std"] / 10 for m in names]
+    arcs = [summary[m]["arc_length_mm"] for m in names]
+    med = np.array([a["median"] for a in arcs], dtype=float) / 10
+    q1 = np.array([a["q1"] for a in arcs], dtype=float) / 10
+    q3 = np.array([a["q3"] for a in arcs], dtype=float) / 10
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.bar(names, means, yerr=stds, capsize=4, color=[COLORS.get(m, "gray") for m in names])
+    ax.bar(
+        names,
+        np.nan_to_num(med),
+        yerr=np.nan_to_num(np.vstack([med - q1, q3 - med])),
+        capsize=4,
+        color=[COLORS.get(m, "gray") for m in names],
+    )
+    for k, m in enumerate(names):
+        ax.annotate(
+            f"{summary[m]['reached']}/{summary[m]['trials']}",
+            (k, float(np.nan_to_num(q3[k]))),
+            textcoords="offset points",
+            xytext=(0, 4),
+            ha="center",
+            fontsize=7,
+        )
     ax.set_ylabel("arc length to target detection (cm)")
-    ax.set_title("Efficiency: total arc length (mean ± std)")
+    ax.set_title("Arc length over reached trials only (median, IQR whiskers; n reached/N)")
     ax.tick_params(axis="x", rotation=20)
     return _save(plt, fig, out / "arc_length.png")
 

@@ -40,9 +40,12 @@ from anatomap.planner.sensing.world import build_world
 from anatomap.planner.storage import atomic_write_json
 
 __all__ = [
+    "BASELINE_TRIAL_FIELDS",
+    "GateReport",
     "ScenarioSource",
     "StoredSource",
     "SyntheticSource",
+    "baseline_document",
     "compare_to_baseline",
     "make_executor",
     "parse_methods",
@@ -328,41 +331,81 @@ def _progress(total: int, enabled: bool) -> Any:
     return tqdm(total=total, desc="trials", unit="trial", disable=not enabled, smoothing=0.1)
 
 
-def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+def _mean(values: Sequence[float]) -> float:
     arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
-    if arr.size == 0:
-        return math.nan, math.nan
-    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+    return float(arr.mean()) if arr.size else math.nan
 
 
-def summarize(trials: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
-    """Per method: arc length (mm) mean ± std, reached count, AUPRC, ratios."""
+#: Reference methods the summary pairs every method with (when they were evaluated).
+REFERENCES = ("ours", "oracle")
+
+
+def summarize(
+    trials: Sequence[dict[str, Any]], methods: Sequence[str], reference: str = "ours"
+) -> dict[str, Any]:
+    """Per method: reached count, unreached trials, arc length over reached trials,
+    AUPRC with its CI and the paired ratios to ``ours`` and ``oracle`` (see
+    :mod:`anatomap.planner.evaluation.stats`).
+
+    Schema per method::
+
+        {"trials", "reached", "unreached": [{"scenario", "start_index", "seed",
+         "stop_reason", "detection_fraction", "total_length_mm"}],
+         "arc_length_mm": {"n", "mean", "median", "q1", "q3", "std"},   # reached only
+         "auprc": {"n", "mean", "ci_low", "ci_high"},                   # all trials
+         "paired": {REF: {"n_pairs", "ratio", "ci_low", "ci_high", "wins", "losses",
+                          "ties", "auprc_diff", "auprc_diff_ci_low",
+                          "auprc_diff_ci_high", ...}},   # REF in ("ours", "oracle") run
+         "positive_rate_mean", "detection_mean", "median_iteration_ms",
+         "separated_from_reference": "shorter" | "longer" | "not separated"}
+
+    ``separated_from_reference`` reads the CI of the paired ratio to ``reference``.
+    """
+    from anatomap.planner.evaluation import stats
+
+    by_method = {m: [t for t in trials if t["method"] == m] for m in methods}
+    index = {m: stats.index_trials(ts, m) for m, ts in by_method.items()}
+    refs = [r for r in dict.fromkeys((reference, *REFERENCES)) if r in by_method]
     rows: dict[str, Any] = {}
     for m in methods:
-        ts = [t for t in trials if t["method"] == m]
-        arc_m, arc_s = _mean_std([t["arc_length_mm"] for t in ts])
-        au_m, au_s = _mean_std([t["auprc"] for t in ts])
+        ts = by_method[m]
         iters = [it for t in ts for it in t.get("per_iteration", [])]
         it_ms = [
             i["map_update_ms"] + i["ei_ms"] + i["vertex_values_ms"] + i["search_ms"] for i in iters
         ]
+        paired = {
+            ref: (
+                stats.identity_stats(ts)
+                if ref == m
+                else stats.paired_stats(stats.pair_up(index[m], index[ref]))
+            )
+            for ref in refs
+        }
         rows[m] = {
             "trials": len(ts),
             "reached": sum(bool(t["reached"]) for t in ts),
-            "arc_length_mm_mean": arc_m,
-            "arc_length_mm_std": arc_s,
-            "auprc_mean": au_m,
-            "auprc_std": au_s,
-            "positive_rate_mean": _mean_std([t["positive_rate"] for t in ts])[0],
-            "detection_mean": _mean_std([t["detection_fraction"] for t in ts])[0],
+            "unreached": [
+                {
+                    "scenario": t["scenario"],
+                    "start_index": int(t["start_index"]),
+                    "seed": int(t["seed"]),
+                    "stop_reason": str(t.get("stop_reason", "")),
+                    "detection_fraction": float(t.get("detection_fraction", math.nan)),
+                    "total_length_mm": float(t.get("total_length_mm", math.nan)),
+                }
+                for t in ts
+                if not t["reached"]
+            ],
+            "arc_length_mm": stats.arc_length_stats(t["arc_length_mm"] for t in ts if t["reached"]),
+            "auprc": stats.mean_ci(t["auprc"] for t in ts),
+            "paired": paired,
+            "positive_rate_mean": _mean([t.get("positive_rate", math.nan) for t in ts]),
+            "detection_mean": _mean([t.get("detection_fraction", math.nan) for t in ts]),
             "median_iteration_ms": float(np.median(it_ms)) if it_ms else math.nan,
+            "separated_from_reference": (
+                paired[reference]["verdict"] if reference in paired else "not separated"
+            ),
         }
-    for ref in ("ours", "oracle"):
-        base = rows.get(ref, {}).get("arc_length_mm_mean", math.nan)
-        for m in rows:
-            rows[m][f"ratio_to_{ref}"] = (
-                rows[m]["arc_length_mm_mean"] / base if base and math.isfinite(base) else math.nan
-            )
     return rows
 
 
@@ -386,34 +429,125 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
-def compare_to_baseline(
-    doc: dict[str, Any], baseline: dict[str, Any], tolerance: float
-) -> list[str]:
-    """Regressions of ``doc`` against ``baseline``: one line per failing method/metric.
+#: The per-trial fields a baseline file keeps (see :func:`baseline_document`).
+BASELINE_TRIAL_FIELDS = (
+    "method",
+    "scenario",
+    "start_index",
+    "seed",
+    "reached",
+    "arc_length_mm",
+    "auprc",
+)
+BASELINE_FORMAT = "anatomap-baseline/1"
 
-    A method regresses when its mean arc length exceeds the baseline's by more than
-    ``tolerance`` (relative), or its mean AUPRC falls below the baseline's by more than
-    ``tolerance`` (relative). Methods missing from either side are reported.
+
+def baseline_document(doc: dict[str, Any]) -> dict[str, Any]:
+    """The regression-gate baseline of results document ``doc``: its config and summary
+    and, per trial, only :data:`BASELINE_TRIAL_FIELDS` (what the paired gate reads)."""
+    return {
+        "format": BASELINE_FORMAT,
+        "config": doc["config"],
+        "summary": doc["summary"],
+        "trials": [{k: t[k] for k in BASELINE_TRIAL_FIELDS} for t in doc["trials"]],
+    }
+
+
+@dataclass(frozen=True)
+class GateReport:
+    """Outcome of :func:`compare_to_baseline`: one line per baseline method (each with
+    its paired ratio and CI), the failing ones in ``problems``, and the config settings
+    that differ from the baseline's (``(key, baseline value, current value)``)."""
+
+    lines: list[str]
+    problems: list[str]
+    config_differences: list[tuple[str, Any, Any]]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def compare_to_baseline(
+    doc: dict[str, Any], baseline: dict[str, Any], tolerance: float, *, name: str = "baseline"
+) -> GateReport:
+    """Gate ``doc`` against ``baseline`` with the paired statistics of :mod:`.stats`.
+
+    Trials are paired by ``(method, scenario, start_index, seed)``. For each method of the
+    baseline, over the trials both runs reached: the ratio of sums now / baseline and its
+    bootstrap 95 % CI. A method regresses when
+
+    - the ratio exceeds ``1 + tolerance``, or its CI lies wholly above 1 (significantly
+      longer, however small the change);
+    - its mean AUPRC over the paired trials falls by more than ``tolerance`` (relative);
+    - fewer of the paired trials reached the target now, or baseline trials were not
+      evaluated now, or the method is missing.
+
+    ``baseline`` is a :func:`baseline_document` (or a whole results.json); it must carry
+    per-trial records (``name`` is used in the errors).
     """
+    from anatomap.planner.evaluation import stats
+
     if not 0 <= tolerance < 10:
         raise ConfigError(f"tolerance must be in [0, 10), got {tolerance}")
-    base = baseline.get("summary") or summarize(
-        baseline.get("trials", []), baseline.get("config", {}).get("methods", [])
-    )
-    now = doc["summary"]
-    problems = []
-    for m, b in base.items():
-        if m not in now:
-            problems.append(f"{m}: in the baseline but not evaluated")
+    base_trials = baseline.get("trials") if isinstance(baseline, dict) else None
+    if not isinstance(base_trials, list) or not base_trials:
+        raise ConfigError(
+            f"{name}: no per-trial records ('trials'); regenerate it with "
+            "`anatomap evaluate ... --write-baseline FILE`"
+        )
+    missing_fields = [
+        f
+        for f in BASELINE_TRIAL_FIELDS
+        if any(f not in t for t in base_trials if isinstance(t, dict))
+    ]
+    if missing_fields or not all(isinstance(t, dict) for t in base_trials):
+        raise ConfigError(f"{name}: trial records lack field(s) {missing_fields or 'all'}")
+    base_methods = list(dict.fromkeys(t["method"] for t in base_trials))
+    now_trials = doc["trials"]
+    lines, problems = [], []
+    for m in base_methods:
+        ib = stats.index_trials(base_trials, m, where=name)
+        inow = stats.index_trials(now_trials, m, where="this run")
+        if not inow:
+            msg = f"{m}: in the baseline but not evaluated"
+            lines.append(msg + ": REGRESSED")
+            problems.append(msg)
             continue
-        arc, barc = now[m]["arc_length_mm_mean"], b["arc_length_mm_mean"]
-        if math.isfinite(barc) and (not math.isfinite(arc) or arc > barc * (1 + tolerance)):
-            problems.append(
-                f"{m}: mean arc length {arc:.1f} mm > baseline {barc:.1f} mm × {1 + tolerance:g}"
-            )
-        au, bau = now[m]["auprc_mean"], b["auprc_mean"]
-        if math.isfinite(bau) and (not math.isfinite(au) or au < bau * (1 - tolerance)):
-            problems.append(f"{m}: mean AUPRC {au:.3f} < baseline {bau:.3f} × {1 - tolerance:g}")
-        if now[m]["reached"] < b["reached"] and now[m]["trials"] == b["trials"]:
-            problems.append(f"{m}: reached {now[m]['reached']} trials, baseline {b['reached']}")
-    return problems
+        pairs = stats.pair_up(inow, ib)  # (now, baseline): ratio now / baseline
+        p = stats.paired_stats(pairs)
+        why = []
+        lost = len(ib) - len(pairs)
+        if lost:
+            why.append(f"{lost} baseline trial(s) not evaluated now")
+        if p["reached_method"] < p["reached_reference"]:
+            why.append(f"reached {p['reached_method']}, baseline {p['reached_reference']}")
+        ratio, lo, hi = p["ratio"], p["ci_low"], p["ci_high"]
+        if p["reached_reference"] and not math.isfinite(ratio):
+            why.append("no trial reached in both runs")
+        if math.isfinite(ratio) and ratio > 1 + tolerance:
+            why.append(f"length ratio {ratio:.3f} > {1 + tolerance:g}")
+        if math.isfinite(lo) and lo > 1:
+            why.append("significantly longer (CI above 1)")
+        au_base = float(np.mean([b["auprc"] for _, b in pairs])) if pairs else math.nan
+        d = p["auprc_diff"]
+        if math.isfinite(au_base) and math.isfinite(d) and d < -tolerance * abs(au_base):
+            why.append(f"AUPRC fell {-d:.3f} (> {tolerance:g} × baseline {au_base:.3f})")
+        line = (
+            f"{m}: length now/baseline {_f(ratio, 3)} [95% CI {_f(lo, 3)}, {_f(hi, 3)}] over "
+            f"{p['n_pairs']} pair(s), W/L/T {p['wins']}/{p['losses']}/{p['ties']}; "
+            f"AUPRC Δ {_f(d, 3, '+')} [{_f(p['auprc_diff_ci_low'], 3)}, "
+            f"{_f(p['auprc_diff_ci_high'], 3)}]; reached {p['reached_method']}/{len(pairs)} "
+            f"(baseline {p['reached_reference']}/{len(ib)})"
+        )
+        if why:
+            lines.append(f"{line}: REGRESSED ({'; '.join(why)})")
+            problems.append(f"{m}: {'; '.join(why)}")
+        else:
+            lines.append(f"{line}: ok")
+    diffs = stats.config_differences(baseline.get("config", {}), doc.get("config", {}))
+    return GateReport(lines, problems, diffs)
+
+
+def _f(x: float, digits: int, sign: str = "") -> str:
+    return "nan" if x is None or not math.isfinite(x) else f"{x:{sign}.{digits}f}"

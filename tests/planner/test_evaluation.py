@@ -6,11 +6,13 @@ from anatomap.cli.entrypoint import main
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.evaluation import (
     StoredSource,
+    baseline_document,
     compare_to_baseline,
     parse_methods,
     run_evaluation,
     trial_seed,
 )
+from anatomap.planner.evaluation.sweep import BASELINE_TRIAL_FIELDS
 from anatomap.planner.scenario import save_scenario
 from anatomap.planner.testing import tiny_config, tiny_scenario
 
@@ -63,7 +65,11 @@ def test_results_document_and_files(store, tmp_path):
     for t in doc["trials"]:
         by_trial.setdefault((t["scenario"], t["start_index"]), set()).add(t["start"])
     assert all(len(s) == 1 for s in by_trial.values())
-    assert doc["summary"]["oracle"]["ratio_to_oracle"] == pytest.approx(1.0)
+    oracle = doc["summary"]["oracle"]
+    assert oracle["paired"]["oracle"]["ratio"] == pytest.approx(1.0)
+    assert oracle["paired"]["oracle"]["n_pairs"] == oracle["reached"]
+    assert set(doc["summary"]["ours"]["paired"]) == {"ours", "oracle"}
+    assert doc["summary"]["ours"]["arc_length_mm"]["n"] == doc["summary"]["ours"]["reached"]
 
 
 def test_same_seed_same_trials(store):
@@ -79,15 +85,52 @@ def test_same_seed_same_trials(store):
     assert trial_seed(5, "x", 0) != trial_seed(5, "x", 1)
 
 
+def _worse(doc, factor=1.2, auprc_drop=0.0, unreach=0):
+    """``doc`` with every ours trial ``factor`` × longer, AUPRC lowered, some unreached."""
+    out = json.loads(json.dumps(doc))
+    k = 0
+    for t in out["trials"]:
+        if t["method"] == "ours":
+            t["arc_length_mm"] *= factor
+            t["auprc"] -= auprc_drop
+            if k < unreach:
+                t["reached"] = False
+            k += 1
+    return out
+
+
 def test_regression_gate(store):
     doc = run_evaluation(
-        _sources(store)[:1], ["ours"], 1, None, config=tiny_config(), progress=False, figures=False
+        _sources(store),
+        ["ours", "astar-distance"],
+        2,
+        None,
+        config=tiny_config(),
+        progress=False,
+        figures=False,
     )
-    assert compare_to_baseline(doc, doc, 0.0) == []
-    better = json.loads(json.dumps(doc))
-    better["summary"]["ours"]["arc_length_mm_mean"] /= 2
-    problems = compare_to_baseline(doc, better, 0.1)
-    assert problems and "arc length" in problems[0]
+    base = baseline_document(doc)
+    assert set(base["trials"][0]) == set(BASELINE_TRIAL_FIELDS)
+    same = compare_to_baseline(doc, base, 0.0)
+    assert same.ok and same.config_differences == []
+    assert len(same.lines) == 2 and all("[95% CI 1.000, 1.000]" in x for x in same.lines)
+    # 20 % longer on every trial: over the tolerance and significantly longer.
+    worse = compare_to_baseline(_worse(doc, 1.2), base, 0.1)
+    assert not worse.ok
+    assert worse.problems[0].startswith("ours:") and "1.200 > 1.1" in worse.problems[0]
+    assert "CI above 1" in worse.problems[0]
+    assert [x.endswith(": ok") for x in worse.lines] == [False, True]
+    # 2 % longer on every trial: inside the tolerance, but the CI lies wholly above 1.
+    slightly = compare_to_baseline(_worse(doc, 1.02), base, 0.1)
+    assert slightly.problems == ["ours: significantly longer (CI above 1)"]
+    # AUPRC lower beyond the tolerance; trials no longer reached.
+    au = compare_to_baseline(_worse(doc, 1.0, auprc_drop=0.2), base, 0.05)
+    assert len(au.problems) == 1 and "AUPRC fell" in au.problems[0]
+    lost = compare_to_baseline(_worse(doc, 1.0, unreach=1), base, 0.1)
+    assert "reached 3, baseline 4" in lost.problems[0]
+    # A baseline without per-trial records is refused, naming the file.
+    with pytest.raises(ConfigError, match=r"old\.json: no per-trial records"):
+        compare_to_baseline(doc, {"summary": doc["summary"]}, 0.1, name="old.json")
 
 
 def test_parse_methods():
@@ -122,12 +165,24 @@ def test_evaluate_command_with_gate(store, tmp_path, capsys):
     assert main(args(tmp_path / "a")) == 0
     assert "| ours |" in capsys.readouterr().out
     base = tmp_path / "a" / "results.json"
-    doc = json.loads(base.read_text())
-    assert main(args(tmp_path / "b", "--baseline", str(base))) == 0
-    doc["summary"]["ours"]["arc_length_mm_mean"] /= 3  # a baseline we can no longer meet
-    base.write_text(json.dumps(doc))
-    assert main(args(tmp_path / "c", "--baseline", str(base))) == 1
-    assert "regression gate FAILED" in capsys.readouterr().err
+    gate = tmp_path / "gate.json"
+    assert main(args(tmp_path / "b", "--baseline", str(base), "--write-baseline", str(gate))) == 0
+    out = capsys.readouterr().out
+    assert "regression gate passed" in out and "ours: length now/baseline 1.000" in out
+    written = json.loads(gate.read_text())
+    assert set(written) == {"format", "config", "summary", "trials"}
+    assert main(args(tmp_path / "b2", "--baseline", str(gate))) == 0
+    for t in written["trials"]:
+        t["arc_length_mm"] /= 3  # a baseline we can no longer meet
+    gate.write_text(json.dumps(written))
+    assert main(args(tmp_path / "c", "--baseline", str(gate))) == 1
+    captured = capsys.readouterr()
+    assert "regression gate FAILED" in captured.err
+    assert "ours: length now/baseline 3.000 [95% CI" in captured.out
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"summary": {}}))
+    assert main(args(tmp_path / "d", "--baseline", str(old))) == 2
+    assert f"--baseline {old}: not a baseline" in capsys.readouterr().err
     assert main(["evaluate", "--store", str(tmp_path / "missing"), "--out", str(tmp_path)]) == 2
 
 
