@@ -18,6 +18,7 @@ __all__ = ["main"]
 
 COMMAND_MODULES = [
     "anatomap.cli.commands.evaluate",
+    "anatomap.cli.commands.compare",
     "anatomap.cli.commands.tune",
     "anatomap.cli.commands.serve",
     "anatomap.cli.commands.ingest",
