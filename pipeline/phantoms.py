@@ -7,6 +7,11 @@ them within ~45 mm of the anterior liver surface (so a 50 mm probe sees them). T
 anatomy is defined in the world frame (RAS+ mm) and sampled on the voxel grid, so the
 same phantom written with different affines is the same patient.
 
+A *varied* mode (:data:`VARIED`, ``anatomap phantoms --varied``; the ``phantoms``
+evaluation suite) widens the draws: liver scale 0.7–1.05, lobe semi-axes jittered by
+±30 % (shape), lobe bumps up to 14 %, 1–6 tumors of 5–40 mm diameter, and a grid sized
+to the liver at 1.0–1.5 mm in-plane. The default draws are unchanged by it.
+
 Files are written as LiTS ships them: ``volume-N.nii`` (int16 Hounsfield units, qform
 and sform set, anisotropic spacing: in-plane 0.6–1.3 mm, slices 0.7–5 mm) and
 ``segmentation-N.nii`` (uint8: 0 background, 1 liver, 2 tumor).
@@ -27,8 +32,10 @@ from anatomap.planner.storage import atomic_path
 
 __all__ = [
     "ORIENTATIONS",
+    "VARIED",
     "Phantom",
     "PhantomAnatomy",
+    "Variation",
     "make_anatomy",
     "make_phantom",
     "phantom_affine",
@@ -40,6 +47,36 @@ __all__ = [
 ORIENTATIONS = ("LPS", "RAS", "RAI")
 _FOV_XY_MM = 220.0  # field of view the anatomy is designed for (scale 1)
 _FOV_Z_MM = 170.0
+_VARIED_FOV_XY_MM = 260.0  # the varied lobes' extent at scale 1 (x: -107..127 mm)
+_VARIED_FOV_Z_MM = 200.0
+
+
+@dataclass(frozen=True)
+class Variation:
+    """Ranges of the varied phantoms (see :data:`VARIED`).
+
+    Attributes
+    ----------
+    scale : (lo, hi) — linear liver/body size factor (1 = an adult liver ~190 mm wide)
+    lobe_jitter : (lo, hi) — factor on each lobe semi-axis (the liver's shape)
+    bump_amp : (lo, hi) — relative amplitude of the lobes' surface bumps
+    n_tumors : (lo, hi) — inclusive tumor count range (placement may find fewer)
+    tumor_diameter_mm : (lo, hi) — tumor diameters (every semi-axis within half of it)
+    spacing_xy_mm : (lo, hi) — in-plane voxel spacing
+    spacing_z_mm : tuple — slice spacings to choose from
+    """
+
+    scale: tuple[float, float] = (0.7, 1.05)
+    lobe_jitter: tuple[float, float] = (0.7, 1.3)
+    bump_amp: tuple[float, float] = (0.03, 0.14)
+    n_tumors: tuple[int, int] = (1, 6)
+    tumor_diameter_mm: tuple[float, float] = (5.0, 40.0)
+    spacing_xy_mm: tuple[float, float] = (1.0, 1.5)
+    spacing_z_mm: tuple[float, ...] = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
+
+
+#: The varied phantoms of the ``phantoms`` evaluation suite.
+VARIED = Variation()
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,7 +136,11 @@ def _anterior_top_mm(anat: PhantomAnatomy, x: float, z: float) -> float | None:
 
 
 def make_anatomy(
-    seed: int, *, scale: float = 1.0, n_tumors: int | tuple[int, int] = (0, 5)
+    seed: int,
+    *,
+    scale: float = 1.0,
+    n_tumors: int | tuple[int, int] = (0, 5),
+    variation: Variation | None = None,
 ) -> PhantomAnatomy:
     """Draw a patient from ``seed``.
 
@@ -110,10 +151,16 @@ def make_anatomy(
         Linear size factor (1 = an adult liver about 190 mm wide).
     n_tumors : int or (lo, hi)
         Number of tumors, or the inclusive range to draw it from.
+    variation : Variation, optional
+        Wider ranges for lobe shape, bumps and tumor sizes (tumor diameters in mm, not
+        scaled); None draws the default phantoms (same numbers of draws, so the default
+        stream is untouched by this option).
     """
     rng = np.random.default_rng([int(seed), 0xA7A])
     s = float(scale)
     j = lambda lo, hi, n=3: rng.uniform(lo, hi, size=n)  # noqa: E731
+    jitter = (0.88, 1.12) if variation is None else variation.lobe_jitter
+    bumps = (0.03, 0.08) if variation is None else variation.bump_amp
     base = [
         (np.array([30.0, 5.0, 0.0]), np.array([62.0, 45.0, 62.0])),  # right lobe
         (np.array([-35.0, 22.0, 12.0]), np.array([45.0, 24.0, 36.0])),  # left lobe
@@ -122,7 +169,7 @@ def make_anatomy(
     lobes = []
     for centre, semi in base:
         c = (centre + j(-5.0, 5.0)) * s
-        a = semi * j(0.88, 1.12) * s
+        a = semi * j(*jitter) * s
         u = rng.normal(size=3)
         lobes.append(
             (
@@ -130,7 +177,7 @@ def make_anatomy(
                 a,
                 u / np.linalg.norm(u),
                 float(rng.uniform(0, 2 * np.pi)),
-                float(rng.uniform(0.03, 0.08)),
+                float(rng.uniform(*bumps)),
             )
         )
     body = np.array([100.0, 82.0]) * s * rng.uniform(0.97, 1.05, size=2)
@@ -150,11 +197,16 @@ def make_anatomy(
     unit = rng.normal(size=(26, 3))
     unit /= np.linalg.norm(unit, axis=1, keepdims=True)
     tumors: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
-    for _ in range(400):
+    for _ in range(400 if variation is None else 3000):
         if len(tumors) >= count:
             break
-        radius = float(np.exp(rng.uniform(np.log(4.0), np.log(16.0)))) * max(s, 0.6)
-        semi = radius * rng.uniform(0.8, 1.25, size=3)
+        if variation is None:
+            radius = float(np.exp(rng.uniform(np.log(4.0), np.log(16.0)))) * max(s, 0.6)
+            semi = radius * rng.uniform(0.8, 1.25, size=3)
+        else:
+            r_lo, r_hi = (d / 2.0 for d in variation.tumor_diameter_mm)
+            radius = float(np.exp(rng.uniform(np.log(r_lo), np.log(r_hi))))
+            semi = np.clip(radius * rng.uniform(0.8, 1.25, size=3), r_lo, r_hi)
         x, z = rng.uniform(lo[0], hi[0]), rng.uniform(lo[2], hi[2])
         top = _anterior_top_mm(anat, x, z)
         if top is None:
@@ -216,13 +268,19 @@ def make_phantom(
     spacing_mm: tuple[float, float, float] | None = None,
     orientation: str | None = None,
     n_tumors: int | tuple[int, int] = (0, 5),
+    variation: Variation | None = None,
 ) -> Phantom:
     """Sample phantom ``seed`` on a voxel grid (options default to seeded draws).
 
     The anatomy depends only on ``seed``, the field of view and ``n_tumors``; the
-    orientation does not change it.
+    orientation does not change it. With ``variation`` (:data:`VARIED`) the liver's
+    scale, shape and tumors are drawn from its wider ranges, ``n_tumors`` from
+    ``variation.n_tumors``, and the spacing and grid (unless given) are sized to the
+    liver; the default phantoms are unchanged.
     """
     rng = np.random.default_rng([int(seed), 0x9E0])
+    if variation is not None:
+        return _make_varied(seed, rng, shape, spacing_mm, orientation, variation)
     if spacing_mm is None:
         sxy = float(rng.uniform(0.6, 1.3))
         spacing_mm = (sxy, sxy, float(rng.choice([0.7, 1.0, 1.5, 2.0, 2.5, 3.0, 5.0])))
@@ -235,6 +293,47 @@ def make_phantom(
     fov = np.asarray(shape, dtype=np.float64) * np.asarray(spacing_mm)
     scale = float(min(1.0, min(fov[0], fov[1]) / _FOV_XY_MM, fov[2] / _FOV_Z_MM))
     anat = make_anatomy(seed, scale=scale, n_tumors=n_tumors)
+    return _sample(seed, rng, anat, shape, spacing_mm, orientation, scale)
+
+
+def _make_varied(
+    seed: int,
+    rng: np.random.Generator,
+    shape: tuple[int, int, int] | None,
+    spacing_mm: tuple[float, float, float] | None,
+    orientation: str | None,
+    variation: Variation,
+) -> Phantom:
+    """A varied phantom: scale, spacing and grid from a stream of their own."""
+    vrng = np.random.default_rng([int(seed), 0x5A7])
+    scale = float(vrng.uniform(*variation.scale))
+    if spacing_mm is None:
+        sxy = float(vrng.uniform(*variation.spacing_xy_mm))
+        spacing_mm = (sxy, sxy, float(vrng.choice(variation.spacing_z_mm)))
+    if orientation is None:
+        orientation = ORIENTATIONS[int(vrng.integers(len(ORIENTATIONS)))]
+    if shape is None:
+        # Room for the largest jittered, bumped lobes at this scale (the anatomy is
+        # centred in the grid), plus a margin.
+        n = int(np.ceil((_VARIED_FOV_XY_MM * scale + 10.0) / spacing_mm[0]))
+        nz = max(32, int(np.ceil((_VARIED_FOV_Z_MM * scale + 10.0) / spacing_mm[2])))
+        shape = (n, n, nz)
+    anat = make_anatomy(seed, scale=scale, n_tumors=variation.n_tumors, variation=variation)
+    phantom = _sample(seed, rng, anat, shape, spacing_mm, orientation, scale)
+    phantom.meta["variation"] = True
+    return phantom
+
+
+def _sample(
+    seed: int,
+    rng: np.random.Generator,
+    anat: PhantomAnatomy,
+    shape: tuple[int, int, int],
+    spacing_mm: tuple[float, float, float],
+    orientation: str,
+    scale: float,
+) -> Phantom:
+    """Sample ``anat`` on the voxel grid (the world offset drawn from ``rng``)."""
     centre = np.array([0.0, 0.0, 0.0]) + np.round(rng.uniform(-40, 40, size=3), 1)
     affine = phantom_affine(shape, spacing_mm, orientation, centre_mm=centre)
     # Axis-aligned affines: world x depends on i only, y on j only, z on k only.
@@ -304,11 +403,14 @@ def write_phantoms(
     shape: tuple[int, int, int] | None = None,
     n_tumors: int | tuple[int, int] = (0, 5),
     compress: bool = False,
+    variation: Variation | None = None,
 ) -> list[tuple[Path, Path]]:
     """Write ``count`` phantoms as ``volume-N.nii`` / ``segmentation-N.nii`` in ``out_dir``.
 
     Phantom ``N`` is drawn from ``(seed, N)``; orientations cycle through
-    :data:`ORIENTATIONS` so any three consecutive phantoms use all three.
+    :data:`ORIENTATIONS` so any three consecutive phantoms use all three. With
+    ``variation`` (e.g. :data:`VARIED`) the phantoms are varied (see :func:`make_phantom`;
+    ``n_tumors`` is then ``variation.n_tumors``).
 
     Returns
     -------
@@ -325,6 +427,7 @@ def write_phantoms(
             shape=shape,
             orientation=ORIENTATIONS[(int(seed) + n) % len(ORIENTATIONS)],
             n_tumors=n_tumors,
+            variation=variation,
         )
         pairs.append(write_pair(phantom, out / f"volume-{n}{ext}", out / f"segmentation-{n}{ext}"))
     return pairs

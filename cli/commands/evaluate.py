@@ -1,13 +1,61 @@
-"""``anatomap evaluate``: every method over synthetic layouts or stored scenarios."""
+"""``anatomap evaluate``: every method over synthetic layouts, stored scenarios or a suite.
+
+Suites (``--suite NAME``) fix the scenarios, starts and seed of a benchmark, so one
+command reproduces it; ``--methods``, ``--workers``, ``--out`` and ``--set`` still apply:
+
+===============  ==========================================================================
+suite            scenarios
+===============  ==========================================================================
+synthetic-large  30 synthetic layouts (layout seed 0: layouts 0-29) × 10 starts, seed 0
+synthetic-dev    the same drawn with seed 1 (for developing and tuning)
+phantoms         12 varied LiTS-format phantoms (``anatomap phantoms --varied --seed 10``),
+                 ingested through the pipeline, × 10 starts, seed 10
+phantoms-dev     the same with seed 11
+===============  ==========================================================================
+
+The benchmark suites' seeds (0 and 10) are for reporting only: develop and tune on the
+``-dev`` twins. A phantom suite writes its phantoms to ``OUT/suite-NAME/phantoms`` and
+ingests them into ``OUT/suite-NAME/store`` (or ``--store DIR``; finished cases are
+skipped, so a store is reused). ``--starts`` and ``--layouts`` (the number of layouts or
+phantoms) may shrink a suite for a smoke run; the summary then says so.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from anatomap.cli.commands._common import add_config_args, config_from_args
+
+__all__ = ["SUITES", "Suite", "register", "run"]
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A benchmark: ``count`` synthetic layouts or varied phantoms × ``starts``, ``seed``
+    (layouts and phantoms are drawn with it, and it seeds the trials)."""
+
+    name: str
+    kind: str  # "synthetic" | "phantoms"
+    count: int
+    starts: int
+    seed: int
+    dev_twin_of: str | None = None
+
+
+SUITES = {
+    s.name: s
+    for s in (
+        Suite("synthetic-large", "synthetic", 30, 10, 0),
+        Suite("synthetic-dev", "synthetic", 30, 10, 1, dev_twin_of="synthetic-large"),
+        Suite("phantoms", "phantoms", 12, 10, 10),
+        Suite("phantoms-dev", "phantoms", 12, 10, 11, dev_twin_of="phantoms"),
+    )
+}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,12 +65,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Run every method over scenarios × random starts; write results.json, "
         "summary.md and figures to --out.",
     )
-    src = p.add_mutually_exclusive_group(required=True)
+    src = p.add_mutually_exclusive_group()
     src.add_argument("--synthetic", action="store_true", help="use synthetic layouts")
-    src.add_argument("--store", metavar="DIR", help="use the scenarios in this store")
-    p.add_argument("--layouts", type=int, default=10, help="synthetic layouts (default 10)")
+    src.add_argument(
+        "--store",
+        metavar="DIR",
+        help="use the scenarios in this store (with a phantom --suite: ingest into it)",
+    )
+    p.add_argument(
+        "--suite",
+        choices=sorted(SUITES),
+        help="a benchmark suite: synthetic-large, phantoms, or their -dev twins (see --help)",
+    )
+    p.add_argument(
+        "--layouts",
+        type=int,
+        default=None,
+        help="synthetic layouts (default 10), or a suite's layouts/phantoms (smoke runs)",
+    )
     p.add_argument("--scenarios", nargs="+", metavar="ID", help="only these stored scenario ids")
-    p.add_argument("--starts", type=int, default=10, help="random starts per scenario (default 10)")
+    p.add_argument(
+        "--starts", type=int, default=None, help="random starts per scenario (default 10)"
+    )
     p.add_argument("--methods", default="all", help="'all' or a comma-separated list")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument(
@@ -31,7 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--scheduler", metavar="ADDR", help="Dask scheduler address (e.g. tcp://host:8786)"
     )
-    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--seed", type=int, default=None, help="base seed (default 0)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -53,6 +117,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and per trial: method, scenario, start_index, seed, reached, arc_length_mm, auprc)",
     )
     add_config_args(p)
+    p.epilog = "suites: " + "; ".join(
+        f"{s.name}: {s.count} {s.kind} × {s.starts} starts, seed {s.seed}" for s in SUITES.values()
+    )
     p.set_defaults(func=run)
 
 
@@ -74,11 +141,42 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     methods = parse_methods(args.methods)
     sources: list[SyntheticSource | StoredSource]
-    if args.synthetic:
-        if args.layouts < 1:
-            raise ConfigError(f"--layouts must be >= 1, got {args.layouts}")
-        sources = [SyntheticSource(layout=k, seed=args.seed) for k in range(args.layouts)]
-    else:
+    extra: dict[str, Any] = {"command": "anatomap " + " ".join(sys.argv[1:])}
+    if args.suite:
+        suite = SUITES[args.suite]
+        if args.seed is not None:
+            raise ConfigError(
+                f"--seed: suite {suite.name} fixes its seed ({suite.seed}); develop on a -dev "
+                "twin instead of changing it"
+            )
+        if args.synthetic or args.scenarios or (args.store and suite.kind == "synthetic"):
+            raise ConfigError(
+                f"--suite {suite.name} sets the scenarios: not with --synthetic, --scenarios"
+                + (" or --store" if suite.kind == "synthetic" else "")
+            )
+        count = suite.count if args.layouts is None else args.layouts
+        starts = suite.starts if args.starts is None else args.starts
+        seed = suite.seed
+        if count < 1:
+            raise ConfigError(f"--layouts must be >= 1, got {count}")
+        changed = {
+            k: v
+            for k, v, d in (("count", count, suite.count), ("starts", starts, suite.starts))
+            if v != d
+        }
+        extra.update(suite=suite.name, suite_definition=asdict(suite), suite_changed=changed)
+        if suite.kind == "synthetic":
+            sources = [SyntheticSource(layout=k, seed=seed) for k in range(count)]
+        else:
+            sources = _phantom_suite(suite, count, args, extra)
+    elif args.synthetic:
+        layouts = 10 if args.layouts is None else args.layouts
+        starts, seed = (10 if args.starts is None else args.starts), args.seed or 0
+        if layouts < 1:
+            raise ConfigError(f"--layouts must be >= 1, got {layouts}")
+        sources = [SyntheticSource(layout=k, seed=seed) for k in range(layouts)]
+    elif args.store:
+        starts, seed = (10 if args.starts is None else args.starts), args.seed or 0
         store = Path(args.store)
         if not store.is_dir():
             raise ConfigError(f"--store {store}: no such directory")
@@ -91,6 +189,8 @@ def run(args: argparse.Namespace) -> int:
         if not ids:
             raise ConfigError(f"--store {store}: no scenarios (ingest some with `anatomap ingest`)")
         sources = [StoredSource(str(scenario_dir(store, i))) for i in ids]
+    else:
+        raise ConfigError("one of --synthetic, --store or --suite is required")
     baseline = None
     if args.baseline:
         try:
@@ -109,14 +209,14 @@ def run(args: argparse.Namespace) -> int:
         doc = run_evaluation(
             sources,
             methods,
-            args.starts,
+            starts,
             args.out,
             config=config,
-            seed=args.seed,
+            seed=seed,
             executor=executor,
             progress=not args.no_progress and sys.stderr.isatty(),
             figures=not args.no_figures,
-            extra_config={"command": "anatomap " + " ".join(sys.argv[1:])},
+            extra_config=extra,
         )
     finally:
         if executor is not None:
@@ -142,3 +242,41 @@ def run(args: argparse.Namespace) -> int:
             return 1
         print(f"regression gate passed (tolerance {args.tolerance:g})")
     return 0
+
+
+def _phantom_suite(
+    suite: Suite, count: int, args: argparse.Namespace, extra: dict[str, Any]
+) -> list[Any]:
+    """Write the suite's varied phantoms, ingest them through the pipeline (as
+    ``anatomap ingest`` does) and return the stored scenarios, in phantom order."""
+    from anatomap.pipeline.batch import ingest_many
+    from anatomap.pipeline.discovery import explicit_case
+    from anatomap.pipeline.ingest import IngestParams
+    from anatomap.pipeline.phantoms import VARIED, write_phantoms
+    from anatomap.planner.errors import ConfigError
+    from anatomap.planner.evaluation import StoredSource
+    from anatomap.planner.scenario import scenario_dir
+
+    work = Path(args.out) / f"suite-{suite.name}"
+    ph_dir = work / "phantoms"
+    store = Path(args.store) if args.store else work / "store"
+    print(f"suite {suite.name}: writing {count} varied phantoms (seed {suite.seed}) to {ph_dir}")
+    pairs = write_phantoms(ph_dir, count, suite.seed, variation=VARIED)
+    cases = [explicit_case(vol, seg) for vol, seg in pairs]  # lits-N, as a LiTS folder gives
+    report = ingest_many(
+        cases,
+        store,
+        workers=args.workers,
+        params=IngestParams(),
+        progress=not args.no_progress and sys.stderr.isatty(),
+    )
+    if report.failed:
+        lines = "; ".join(f"{o.case_id}: {o.error}" for o in report.failed)
+        raise ConfigError(f"suite {suite.name}: ingest into {store} failed for {lines}")
+    print(
+        f"suite {suite.name}: {report.count('ingested')} ingested, "
+        f"{report.count('skipped')} already in {store} ({report.seconds:.0f} s)"
+    )
+    extra.update(suite_phantoms=str(ph_dir), suite_store=str(store))
+    ids = [o.scenario_id for o in report.outcomes]
+    return [StoredSource(str(scenario_dir(store, i))) for i in ids if i is not None]

@@ -39,16 +39,32 @@ def register(subparsers: Any) -> None:
         help="voxel grid (default: drawn, 128-256 in-plane; 512,512,200 is LiTS size)",
     )
     parser.add_argument("--gzip", action="store_true", help="write .nii.gz")
+    parser.add_argument(
+        "--varied",
+        action="store_true",
+        help="varied phantoms (the 'phantoms' evaluation suite's): liver scale 0.7-1.05, "
+        "lobe shapes ±30%%, 1-6 tumors of 5-40 mm diameter, grid sized to the liver "
+        "(1.0-1.5 mm in-plane); not with --shape",
+    )
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from anatomap.pipeline.phantoms import write_phantoms
+    from anatomap.pipeline.phantoms import VARIED, write_phantoms
     from anatomap.planner.errors import ConfigError
 
     if args.count < 1:
         raise ConfigError(f"--count must be at least 1, got {args.count}")
-    pairs = write_phantoms(args.out, args.count, args.seed, shape=args.shape, compress=args.gzip)
+    if args.varied and args.shape is not None:
+        raise ConfigError("--varied and --shape are exclusive (varied phantoms size their grid)")
+    pairs = write_phantoms(
+        args.out,
+        args.count,
+        args.seed,
+        shape=args.shape,
+        compress=args.gzip,
+        variation=VARIED if args.varied else None,
+    )
     for vol, seg in pairs:
         print(f"{vol}  {seg}")
     return 0

@@ -71,7 +71,13 @@ def format_summary(doc: dict[str, Any]) -> str:
     """
     summary = doc["summary"]
     cfg = doc["config"]
-    suite = f"suite `{cfg['suite']}`: " if cfg.get("suite") else ""
+    suite = ""
+    if cfg.get("suite"):
+        changed = ", ".join(f"{k}={v}" for k, v in (cfg.get("suite_changed") or {}).items())
+        suite = f"suite `{cfg['suite']}`" + (
+            f" (reduced for this run: {changed}; not the benchmark)" if changed else ""
+        )
+        suite += ": "
     lines = [
         "# anatomap evaluation",
         "",

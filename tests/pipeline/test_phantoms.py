@@ -54,3 +54,62 @@ def test_tumors_mostly_shallow() -> None:
     depths_mm = np.array(depths)
     assert len(depths_mm) >= 10
     assert np.mean(depths_mm <= 45.0) >= 0.7
+
+
+def _sha(path: Path) -> str:
+    return sha256_file(path)
+
+
+def test_default_phantoms_unchanged_by_the_varied_mode(tmp_path: Path) -> None:
+    """The default output for existing arguments is byte-identical to before the varied
+    mode existed (hashes recorded from that code, as the CI gate's phantoms are)."""
+    pairs = write_phantoms(tmp_path, 2, 5, shape=(64, 64, 24))
+    assert [(_sha(v), _sha(s)) for v, s in pairs] == [
+        (
+            "b7ca6241499e372848d89fc699f5c4d827cf599fb4115edca28ada485d3ba95d",
+            "6d869ef18db188a932cb61e7d8806c36b73041205354f086a3bce4cd3fd33396",
+        ),
+        (
+            "43d5ebf92040b4ea32562dfc65138a3a3ae8a18944fce21c5ae9470c5bf68dc2",
+            "af8620b49da24f0e580a0efc86cc8dace510a3e162ffec510999ba5b40fa39d0",
+        ),
+    ]
+
+
+def test_varied_phantoms_span_shape_size_and_tumors() -> None:
+    from anatomap.pipeline.phantoms import VARIED
+
+    counts, diameters, scales, volumes, shapes = [], [], [], [], set()
+    for n in range(12):  # the `phantoms` suite's twelve (seed 10), on a coarse grid
+        p = make_phantom(
+            10 * 1000 + n, orientation="RAS", variation=VARIED, spacing_mm=(2.5, 2.5, 4.0)
+        )
+        assert p.meta["variation"] is True
+        counts.append(len(p.meta["tumors"]))
+        for t in p.meta["tumors"]:
+            d = 2 * np.asarray(t["semi_axes_mm"])
+            assert np.all(d >= 5.0 - 1e-9) and np.all(d <= 40.0 + 1e-9)
+            diameters.append(float(d.max()))
+        scales.append(p.meta["scale"])
+        shapes.add(tuple(p.meta["shape"]))
+        labels = p.labels
+        # The liver stays inside the grid (the grid is sized to it).
+        assert (labels == 1).any()
+        for ax in range(3):
+            assert not np.take(labels, [0, -1], axis=ax).any()
+        volumes.append(float((labels >= 1).sum() * np.prod(p.meta["spacing_mm"])) / 1000)
+    assert min(counts) >= 1 and max(counts) <= 6 and len(set(counts)) >= 4
+    assert min(diameters) < 10 and max(diameters) > 30
+    assert max(scales) - min(scales) > 0.2
+    assert max(volumes) > 2 * min(volumes)  # liver volume in cm³
+    assert len(shapes) == 12
+
+
+def test_phantoms_command_varied(tmp_path: Path, capsys) -> None:
+    from anatomap.cli.entrypoint import main
+
+    assert main(["phantoms", "--out", str(tmp_path), "--count", "1", "--varied"]) == 0
+    img = nib.load(tmp_path / "volume-0.nii")
+    assert img.get_data_dtype() == np.int16 and 1.0 <= img.header.get_zooms()[0] <= 1.5
+    assert main(["phantoms", "--out", str(tmp_path), "--varied", "--shape", "64,64,24"]) == 2
+    assert "--varied and --shape are exclusive" in capsys.readouterr().err

@@ -205,3 +205,47 @@ def test_results_do_not_depend_on_worker_count(store):
         ]
 
     assert strip(a) == strip(b)
+
+
+def test_suite_arguments(tmp_path, capsys):
+    out = str(tmp_path / "o")
+    assert main(["evaluate", "--out", out]) == 2
+    assert "one of --synthetic, --store or --suite is required" in capsys.readouterr().err
+    assert main(["evaluate", "--suite", "synthetic-large", "--seed", "3", "--out", out]) == 2
+    assert "fixes its seed (0); develop on a -dev twin" in capsys.readouterr().err
+    assert main(["evaluate", "--suite", "synthetic-dev", "--store", out, "--out", out]) == 2
+    assert "not with --synthetic, --scenarios or --store" in capsys.readouterr().err
+    from anatomap.cli.commands.evaluate import SUITES
+
+    assert {n: (s.kind, s.count, s.starts, s.seed) for n, s in SUITES.items()} == {
+        "synthetic-large": ("synthetic", 30, 10, 0),
+        "synthetic-dev": ("synthetic", 30, 10, 1),
+        "phantoms": ("phantoms", 12, 10, 10),
+        "phantoms-dev": ("phantoms", 12, 10, 11),
+    }
+
+
+def test_phantom_suite_generates_ingests_and_evaluates(tmp_path, capsys):
+    """A reduced ``phantoms-dev`` suite through the real pipeline: varied phantoms written
+    as NIfTI, ingested into a store, evaluated; run again, the store is reused."""
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(tiny_config().to_dict()))
+    out = tmp_path / "run"
+    args = [
+        "evaluate", "--suite", "phantoms-dev", "--layouts", "1", "--starts", "1",
+        "--methods", "ours", "--out", str(out), "--workers", "1", "--no-figures",
+        "--no-progress", "--config", str(cfg), "--set", "stop.max_iterations=5",
+    ]  # fmt: skip
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "1 ingested, 0 already in" in printed
+    assert "reduced for this run: count=1, starts=1; not the benchmark" in printed
+    work = out / "suite-phantoms-dev"
+    assert (work / "phantoms" / "volume-0.nii").is_file()
+    assert len(list((work / "store").glob("lits-0-*/scenario.json"))) == 1
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["config"]["suite"] == "phantoms-dev" and doc["config"]["seed"] == 11
+    assert doc["config"]["suite_changed"] == {"count": 1, "starts": 1}
+    assert [t["scenario"] for t in doc["trials"]] == [doc["config"]["scenarios"][0]["id"]]
+    assert main(args) == 0
+    assert "0 ingested, 1 already in" in capsys.readouterr().out
