@@ -224,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(doc))
     print(f"results in {Path(args.out).resolve()}")
     if args.write_baseline:
-        write_json_atomic(args.write_baseline, baseline_document(doc))
+        write_json_atomic(args.write_baseline, baseline_document(doc), indent=1)
         print(f"baseline written to {Path(args.write_baseline).resolve()}")
     if baseline is not None:
         gate = compare_to_baseline(

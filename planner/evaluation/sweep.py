@@ -409,14 +409,14 @@ def summarize(
     return rows
 
 
-def write_json_atomic(path: str | os.PathLike[str], doc: Any) -> None:
+def write_json_atomic(path: str | os.PathLike[str], doc: Any, *, indent: int | None = None) -> None:
     """Write ``doc`` as JSON to ``path``, atomically and durably.
 
     A thin wrapper of :func:`anatomap.planner.storage.atomic_write_json`. Non-finite
     floats are written as ``NaN`` / ``Infinity`` (Python's JSON dialect, which
     :func:`json.load` reads back); numpy scalars and arrays become plain numbers and lists.
     """
-    atomic_write_json(path, doc, allow_nan=True, default=_json_default)
+    atomic_write_json(path, doc, allow_nan=True, default=_json_default, indent=indent)
 
 
 def _json_default(obj: Any) -> Any:
