@@ -18,6 +18,7 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from anatomap.planner.errors import ConfigError
+from anatomap.planner.kernels import astar_csr
 
 __all__ = ["Graph", "NoPath", "astar", "dijkstra", "path_cost", "straight_line"]
 
@@ -89,6 +90,25 @@ def astar(
     graph.check_vertex("target", target)
     if graph.component[source] != graph.component[target]:
         raise NoPath(f"vertex {target} is not reachable from {source}")
+    if heuristic is None or not callable(heuristic):
+        # The compiled search (same algorithm and tie-breaking as the loop below).
+        hv = np.zeros(graph.n) if heuristic is None else np.asarray(heuristic, np.float64)
+        found = astar_csr(graph.indptr, graph.indices, graph.edge_of, weights, hv, source, target)
+        if len(found) == 0:
+            raise NoPath(f"vertex {target} is not reachable from {source}")
+        return [int(v) for v in found]
+    return _astar_python(graph, source, target, weights, heuristic)
+
+
+def _astar_python(
+    graph: Graph,
+    source: int,
+    target: int,
+    weights: NDArray[np.floating],
+    heuristic: Callable[[int], float] | NDArray[np.floating] | None = None,
+) -> list[int]:
+    """:func:`astar` in pure Python (callable heuristics; the reference of the compiled
+    search)."""
     w = np.asarray(weights, dtype=np.float64).tolist()
     if heuristic is None:
         h: Callable[[int], float] = lambda _v: 0.0  # noqa: E731

@@ -316,7 +316,7 @@ class Episode:
         else:
             rows = w.points_touching(stale)
             p, std = self.occ.copy(), self.std.copy()
-            p[rows], std[rows] = self.map.predict(w.phi[rows], w.phi_sq[rows])
+            p[rows], std[rows] = self.map.predict_rows(w.phi, w.phi_sq, rows)
         best = float(p.max())
         self._changed_points = rows  # where the occupancy changed (None: anywhere)
         if rows is None or best != self._best_f:
@@ -333,7 +333,7 @@ class Episode:
         else:
             verts = w.vertices_seeing(rows)
             g = self.g.copy()
-            g[verts] = vertex_values(w.incidence[verts], ei)
+            g[verts] = vertex_values(w.incidence, ei, verts)
             self.g = g
         t2 = time.perf_counter()
         return (t1 - t0) * 1e3, (t2 - t1) * 1e3

@@ -373,7 +373,12 @@ def summarize(
         ts = by_method[m]
         iters = [it for t in ts for it in t.get("per_iteration", [])]
         it_ms = [
-            i["map_update_ms"] + i["ei_ms"] + i["vertex_values_ms"] + i["search_ms"] for i in iters
+            i["map_update_ms"]
+            + i["ei_ms"]
+            + i["vertex_values_ms"]
+            + i.get("stop_ms", 0.0)
+            + i["search_ms"]
+            for i in iters
         ]
         paired = {
             ref: (

@@ -12,7 +12,7 @@ ground-truth volume.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 
 from anatomap.planner.caching import BALL_OFFSETS_CACHE_SIZE, BoundedCache
 from anatomap.planner.errors import ConfigError
+from anatomap.planner.kernels import cone_lattice_hits
 
 __all__ = ["Cone"]
 
@@ -145,10 +146,16 @@ class LatticeIndex:
     origin_mm: NDArray[np.float64]
     spacing_mm: float
     ids: NDArray[np.int64]
+    _offsets: dict[float, NDArray[np.int64]] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def _ball_offsets(self, radius_mm: float) -> NDArray[np.int64]:
         """Integer cell offsets (S, 3) within ``radius_mm`` + one cell of a centre cell
         (cached per radius and spacing; shared, so treat as read-only)."""
+        mine = self._offsets.get(radius_mm)
+        if mine is not None:
+            return mine
         spacing = self.spacing_mm
 
         def build() -> NDArray[np.int64]:
@@ -158,9 +165,37 @@ class LatticeIndex:
             keep = np.linalg.norm(off, axis=1) * spacing <= radius_mm + spacing
             return off[keep]
 
-        return _OFFSETS.get_or_create((round(radius_mm, 6), spacing), build)
+        out = _OFFSETS.get_or_create((round(radius_mm, 6), spacing), build)
+        self._offsets[radius_mm] = out
+        return out
 
     def cone_points(
+        self, cone: Cone, apexes_mm: NDArray[np.floating], axes: NDArray[np.floating]
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Lattice points inside the cone of each pose (exact test; a compiled loop over
+        the candidate cells, :func:`~anatomap.planner.kernels.cone_lattice_hits`).
+
+        Returns
+        -------
+        pose : (K,) int64 — pose index of each hit, non-decreasing.
+        ids : (K,) int64 — lattice point id of each hit.
+        """
+        apexes = np.atleast_2d(np.asarray(apexes_mm, dtype=np.float64))
+        axes = np.atleast_2d(np.asarray(axes, dtype=np.float64))
+        c, radius = cone.enclosing_ball()
+        return cone_lattice_hits(
+            self.origin_mm,
+            self.spacing_mm,
+            self.ids,
+            self._ball_offsets(radius),
+            apexes,
+            axes,
+            centre_along_mm=c,
+            depth_mm=cone.depth_mm,
+            tan2=cone.tan_half_angle**2,
+        )
+
+    def cone_points_numpy(
         self,
         cone: Cone,
         apexes_mm: NDArray[np.floating],
@@ -168,7 +203,8 @@ class LatticeIndex:
         *,
         batch: int = 32,
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """Lattice points inside the cone of each pose (exact test), vectorised.
+        """:meth:`cone_points` in vectorised numpy (the reference the kernel is tested
+        against).
 
         Returns
         -------

@@ -53,12 +53,17 @@ class ExpectedImprovement:
         return expected_improvement(mean, std, self.best_f, self.xi)
 
 
-def vertex_values(incidence: sparse.csr_matrix, ei: NDArray[np.floating]) -> NDArray[np.float64]:
+def vertex_values(
+    incidence: sparse.csr_matrix,
+    ei: NDArray[np.floating],
+    rows: NDArray[np.int64] | None = None,
+) -> NDArray[np.float64]:
     """``g(V) = max EI over the query points in V's cone``; 0 for a cone with no points.
 
     Parameters
     ----------
-    incidence : (N, Q) csr bool — which query points lie in each vertex's cone.
+    incidence : (N, Q) csr — which query points lie in each vertex's cone.
     ei : (Q,) float — EI at the query points.
+    rows : vertex ids to evaluate (default: all), in their order.
     """
-    return csr_row_max(incidence.indptr, incidence.indices, ei)
+    return csr_row_max(incidence.indptr, incidence.indices, ei, rows)

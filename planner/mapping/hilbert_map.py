@@ -52,8 +52,20 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import cg
 
 from anatomap.planner.config import MapConfig
+from anatomap.planner.kernels import csr_rows_dot
 
 __all__ = ["HilbertMap", "hinge_lattice"]
+
+
+def _probit(
+    a: NDArray[np.float64], s2: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Occupancy mean and bounded std from the logit's mean ``a`` and variance ``s2``."""
+    kappa = 1.0 / np.sqrt(1.0 + math.pi * s2 / 8.0)
+    p = 1.0 / (1.0 + np.exp(-a * kappa))
+    std = np.sqrt(np.clip(p * (1.0 - p) * (1.0 - kappa), 0.0, 0.25))
+    return p, std
+
 
 #: The 26-neighbourhood of the hinge grid (one halo ring).
 _CUBE = ndimage.generate_binary_structure(3, 3)
@@ -320,10 +332,15 @@ class HilbertMap:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Occupancy mean (probit approximation) and bounded standard deviation (≤ 0.5)."""
         a, s2 = self.logit_moments(phi, phi_sq)
-        kappa = 1.0 / np.sqrt(1.0 + math.pi * s2 / 8.0)
-        p = 1.0 / (1.0 + np.exp(-a * kappa))
-        std = np.sqrt(np.clip(p * (1.0 - p) * (1.0 - kappa), 0.0, 0.25))
-        return p, std
+        return _probit(a, s2)
+
+    def predict_rows(
+        self, phi: sparse.csr_matrix, phi_sq: sparse.csr_matrix, rows: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`predict` of ``phi[rows]`` without slicing (the same numbers)."""
+        a = csr_rows_dot(phi.indptr, phi.indices, phi.data, rows, self.mean)
+        s2 = csr_rows_dot(phi_sq.indptr, phi_sq.indices, phi_sq.data, rows, 1.0 / self._diag)
+        return _probit(a, s2)
 
     def predict_points(
         self, points_mm: NDArray[np.floating]

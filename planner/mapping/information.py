@@ -14,6 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import sparse
 
+from anatomap.planner.kernels import csr_rows_union
+
 __all__ = [
     "calibrate",
     "cone_union",
@@ -100,12 +102,9 @@ def cone_union(
     """Lattice points inside any of the cones of vertices ``rows`` (sorted, unique).
 
     A mark over the lattice instead of sorting the concatenated rows (as ``np.unique``
-    would): the same sorted ids, in time linear in the rows' points plus the lattice.
+    would): the same sorted ids, in time linear in the rows' points plus the lattice
+    (:func:`~anatomap.planner.kernels.csr_rows_union`).
     """
-    ip = incidence.indptr
     if len(rows) == 0:
         return np.zeros(0, dtype=np.int64)
-    mark = np.zeros(incidence.shape[1], dtype=bool)
-    for r in rows:
-        mark[incidence.indices[ip[r] : ip[r + 1]]] = True
-    return np.flatnonzero(mark)
+    return csr_rows_union(incidence.indptr, incidence.indices, rows, incidence.shape[1])

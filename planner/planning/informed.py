@@ -37,6 +37,7 @@ from anatomap.planner.config import (
     GainLookaheadConfig,
     GainRateConfig,
 )
+from anatomap.planner.kernels import csc_columns_matvec
 from anatomap.planner.mapping.information import cone_union, path_new_volume, unobserved_weights
 from anatomap.planner.planning.base import (
     GoalPlanner,
@@ -167,7 +168,9 @@ class GainLookahead(GainRate):
             w2 = weights.copy()
             w2[seen] = 0.0
             # Gain of every cone once path₁ is sensed: subtract what path₁ took.
-            gain2 = gain - np.asarray(csc[:, seen] @ weights[seen]).ravel()
+            gain2 = gain - csc_columns_matvec(
+                csc.indptr, csc.indices, csc.data, seen, weights[seen], world.graph.n
+            )
             s2, pred2 = gain_per_distance(world, gain2, v, self.settings.offset_mm)
             order2 = np.argsort(-s2, kind="stable")[: self.settings.second_k]
             rate = rate1

@@ -37,6 +37,7 @@ from anatomap.planner.caching import EDGE_POSES_CACHE_SIZE, WORLD_CACHE_SIZE, Bo
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.geometry.cone import Cone, LatticeIndex
 from anatomap.planner.geometry.points import lattice_points
+from anatomap.planner.kernels import csr_rows_union
 from anatomap.planner.mapping.hilbert_map import HilbertMap
 from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Scenario, Workspace
 from anatomap.planner.search import Graph
@@ -221,18 +222,12 @@ class World:
         """Query points whose features are non-zero at some of ``hinges`` (sorted): the
         points whose prediction changes when only those hinges' weights change."""
         csc = self.phi_csc
-        mark = np.zeros(len(self.query_points_mm), dtype=bool)
-        starts, ends = csc.indptr[hinges], csc.indptr[np.asarray(hinges) + 1]
-        mark[csc.indices[_ranges(starts, ends)]] = True
-        return np.flatnonzero(mark)
+        return csr_rows_union(csc.indptr, csc.indices, hinges, len(self.query_points_mm))
 
     def vertices_seeing(self, points: NDArray[np.int64]) -> NDArray[np.int64]:
         """Vertices whose cone contains some of the query ``points`` (sorted)."""
         csc = self.incidence_csc
-        mark = np.zeros(self.graph.n, dtype=bool)
-        starts, ends = csc.indptr[points], csc.indptr[np.asarray(points) + 1]
-        mark[csc.indices[_ranges(starts, ends)]] = True
-        return np.flatnonzero(mark)
+        return csr_rows_union(csc.indptr, csc.indices, points, self.graph.n)
 
     def edge_poses(self, u: int, v: int, n: int) -> _EdgePoses:
         """The ``n`` poses ``t = 1/n … 1`` travelling edge ``u → v`` (apex and axis
@@ -306,17 +301,6 @@ class _EdgePoses:
     observed: NDArray[np.int64]
     lattice_ids: list[NDArray[np.int64]]
     tumor_ids: list[NDArray[np.int64]]
-
-
-def _ranges(starts: NDArray[np.int64], ends: NDArray[np.int64]) -> NDArray[np.int64]:
-    """The concatenated integer ranges ``[s, e)`` (vectorised ``np.r_``)."""
-    starts = np.asarray(starts, dtype=np.int64)
-    lengths = np.asarray(ends, dtype=np.int64) - starts
-    total = int(lengths.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-    return np.arange(total, dtype=np.int64) + offsets
 
 
 _WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)

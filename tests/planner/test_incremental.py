@@ -66,3 +66,35 @@ def test_edge_sensing_matches_direct_sensing() -> None:
             np.testing.assert_array_equal(res.observed, direct.observed)
             for got, want in zip(res.tumor_hits, direct.tumor_hits, strict=True):
                 np.testing.assert_array_equal(got, want)
+
+
+def test_compiled_cone_points_match_numpy() -> None:
+    scn = tiny_scenario()
+    world = build_world(scn, tiny_config())
+    rng = np.random.default_rng(5)
+    k = rng.choice(world.graph.n, size=40, replace=False)
+    apexes = world.positions_mm[k] + rng.normal(0, 1.5, (40, 3))
+    axes = world.normals[k] + rng.normal(0, 0.2, (40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    got = world.lattice.cone_points(world.cone, apexes, axes)
+    want = world.lattice.cone_points_numpy(world.cone, apexes, axes)
+    assert len(got[1]) > 0
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_compiled_astar_matches_python() -> None:
+    from anatomap.planner.search import _astar_python, astar
+
+    scn = tiny_scenario()
+    world = build_world(scn, tiny_config())
+    rng = np.random.default_rng(9)
+    g = world.graph
+    for _ in range(30):
+        s, t = (int(x) for x in rng.choice(g.n, size=2, replace=False))
+        w = world.edge_lengths_mm * (1 + rng.random(len(world.edges)) * 3)
+        h = np.linalg.norm(world.positions_mm - world.positions_mm[t], axis=1)
+        assert astar(g, s, t, w, h) == _astar_python(g, s, t, w, h)
+        # Integer-valued weights make ties: the tie-breaking must match too.
+        wi = np.ones(len(world.edges))
+        assert astar(g, s, t, wi, None) == _astar_python(g, s, t, wi, None)
