@@ -247,12 +247,12 @@ def _cone_lattice_hits(
 
 
 def cone_lattice_hits(
-    origin_mm: NDArray[np.float64],
+    origin_mm: NDArray[np.floating],
     spacing_mm: float,
-    ids: NDArray[np.int64],
-    offsets: NDArray[np.int64],
-    apexes_mm: NDArray[np.float64],
-    axes: NDArray[np.float64],
+    ids: NDArray[np.integer],
+    offsets: NDArray[np.integer],
+    apexes_mm: NDArray[np.floating],
+    axes: NDArray[np.floating],
     *,
     centre_along_mm: float,
     depth_mm: float,
