@@ -15,6 +15,7 @@ from fastapi import Depends, FastAPI
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse
 
+from anatomap.service import ui
 from anatomap.service.deps import require_token
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import install_error_handlers
@@ -67,6 +68,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(scenarios.router, dependencies=protected, responses=unauthorized)
     app.include_router(jobs.router, dependencies=protected, responses=unauthorized)
+    # The web page (/ui/): its code is public (it shows only a token prompt without a
+    # token); the data it fetches is behind the same token as the API.
+    app.include_router(ui.pages)
+    app.include_router(ui.api, dependencies=protected)
 
     @app.get("/openapi.json", include_in_schema=False, dependencies=protected)
     def openapi() -> dict[str, Any]:
