@@ -215,25 +215,36 @@ export async function showJob({ view }, jobId) {
       });
   };
 
+  // Replay: the run redrawn over REPLAY_MS, frames skipped when drawing is slow.
+  const REPLAY_MS = 4000;
+  let replayStart = null;
+  const replayTick = () => {
+    if (abort.signal.aborted || replayStart === null) return;
+    const n = iterations.length;
+    const k = Math.min(n - 1, Math.floor(((performance.now() - replayStart) / REPLAY_MS) * n));
+    if (k !== shown) {
+      shown = k;
+      draw();
+    }
+    if (k < n - 1) requestAnimationFrame(replayTick);
+    else {
+      replayStart = null;
+      ui.replayed = true;
+      replayBtn.disabled = false;
+    }
+  };
   const replay = () => {
     if (!iterations.length) return;
     live = false;
     replayBtn.disabled = true;
-    let k = 0;
-    const step = () => {
-      if (abort.signal.aborted) return;
-      shown = k;
-      schedule();
-      if (++k < iterations.length) setTimeout(step, Math.max(30, 3000 / iterations.length));
-      else {
-        ui.replayed = true;
-        replayBtn.disabled = false;
-      }
-    };
-    step();
+    shown = -2; // differs from every index: the first tick draws
+    replayStart = performance.now();
+    requestAnimationFrame(replayTick);
   };
   replayBtn.addEventListener("click", replay);
   slider.addEventListener("input", () => {
+    replayStart = null;
+    replayBtn.disabled = false;
     shown = Number(slider.value);
     schedule();
   });
