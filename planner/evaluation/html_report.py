@@ -338,14 +338,16 @@ _RENDER = r"""
       type: "scatter", mode: "lines", name: m, legendgroup: m, showlegend: k === 0,
       x: t.curve.map(p => p[0]), y: t.curve.map(p => p[1]),
       line: {color: D.colors[i], width: 1}, opacity: 0.6,
-      hovertemplate: `${t.scenario} · start ${t.start_index}<br>%{x:.0f} mm: %{y:.3f}<extra>${m}</extra>`}));
+      hovertemplate: `${t.scenario} · start ${t.start_index}<br>` +
+        `%{x:.0f} mm: %{y:.3f}<extra>${m}</extra>`}));
     if (!D.trials.some(t => t.method === m))
       curves.push({type: "scatter", mode: "lines", name: m, x: [], y: [], legendgroup: m});
   });
   Plotly.newPlot("plot-detection", curves,
-    lay("arc length (mm)", "detected fraction", {yaxis: {title: {text: "detected fraction"}, range: [0, 1.02]}}), cfg);
+    lay("arc length (mm)", "detected fraction",
+      {yaxis: {title: {text: "detected fraction"}, range: [0, 1.02]}}), cfg);
   const S = D.by_scenario;
-  const bars = (key, ytitle) => D.methods.map((m, i) => ({type: "bar", name: m,
+  const bars = (key) => D.methods.map((m, i) => ({type: "bar", name: m,
     x: S.scenarios, y: S.scenarios.map(s => S.cells[s][m][key]), marker: {color: D.colors[i]}}));
   Plotly.newPlot("plot-scenario-arc", bars("median_arc_mm"),
     lay("scenario", "median arc length (mm)", {barmode: "group"}), cfg);
