@@ -124,14 +124,14 @@ def _plain(data: Any) -> Any:
     return data
 
 
-def _thin(curve: Any) -> list[list[float]]:
+def _thin(curve: Any) -> list[list[float | None]]:
     if not isinstance(curve, list):
         return []
     pts = [p for p in curve if isinstance(p, list | tuple) and len(p) >= 2]
     if len(pts) > CURVE_POINTS:
         step = len(pts) / CURVE_POINTS
         pts = [pts[int(i * step)] for i in range(CURVE_POINTS)] + [pts[-1]]
-    return [[_num(p[0]), _num(p[1])] for p in pts]  # type: ignore[misc]
+    return [[_num(p[0]), _num(p[1])] for p in pts]
 
 
 # ---------------------------------------------------------------------------- html
