@@ -167,7 +167,8 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
             diff = _ci(
                 q.get("auprc_diff"), q.get("auprc_diff_ci_low"), q.get("auprc_diff_ci_high"), 3
             )
-            return f"{ratio} ({wlt}; n={q.get('n_pairs', '–')})", diff
+            verdict = f"; {q['verdict']}" if isinstance(q.get("verdict"), str) else ""
+            return f"{ratio} ({wlt}; n={q.get('n_pairs', '–')}{verdict})", diff
 
         ours_ratio, ours_diff = vs("ours")
         oracle_ratio, _ = vs("oracle")
