@@ -22,6 +22,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     src = p.add_mutually_exclusive_group()
     src.add_argument("--layout", type=int, default=0, help="synthetic layout (default 0)")
+    src.add_argument(
+        "--layouts",
+        type=int,
+        metavar="N",
+        help="synthetic layouts 0..N-1 drawn with --seed (tune on development seeds, "
+        "not the benchmark's seed 0)",
+    )
     src.add_argument("--scenario", metavar="DIR", help="a stored scenario directory")
     p.add_argument(
         "--lambdas",
@@ -43,7 +50,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--scheduler", metavar="ADDR")
-    p.add_argument("--out", metavar="FILE", help="also write the rows as JSON here")
+    p.add_argument(
+        "--baselines",
+        default="",
+        help="comma-separated methods also run at each threshold (e.g. "
+        "astar-distance,dijkstra-ei): the ablations the rows are paired against",
+    )
+    p.add_argument("--out", metavar="FILE", help="also write the rows and trials as JSON here")
+    p.add_argument("--figure", metavar="PNG", help="draw arc length against λ here")
     add_config_args(p)
     p.set_defaults(func=run)
 
@@ -72,13 +86,19 @@ def run(args: argparse.Namespace) -> int:
     else:
         thresholds = list(default_thresholds(method))
     field = grid_field(method, thresholds)
-    source: SyntheticSource | StoredSource = (
-        StoredSource(args.scenario) if args.scenario else SyntheticSource(args.layout, args.seed)
-    )
+    sources: list[SyntheticSource | StoredSource]
+    if args.scenario:
+        sources = [StoredSource(args.scenario)]
+    elif args.layouts:
+        sources = [SyntheticSource(k, args.seed) for k in range(args.layouts)]
+    else:
+        sources = [SyntheticSource(args.layout, args.seed)]
+    baselines = parse_methods(args.baselines) if args.baselines else []
+    trials: list[dict] = []
     executor = make_executor(args.workers, args.scheduler)
     try:
         rows = grid_search(
-            source,
+            sources,
             lambdas,
             thresholds,
             starts=args.starts,
@@ -87,11 +107,14 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             executor=executor,
             progress=sys.stderr.isatty(),
+            baselines=baselines,
+            trials_out=trials,
         )
     finally:
         if executor is not None:
             executor.shutdown()
-    print(f"grid search of {method} on {source.key}, {args.starts} starts each")
+    where = sources[0].key if len(sources) == 1 else f"{len(sources)} scenarios"
+    print(f"grid search of {method} on {where}, {args.starts} starts each")
     if field is None:
         print(f"λ → planner.lam; {method}'s replanning threshold is not tuned\n")
     else:
@@ -99,10 +122,18 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(rows))
     if args.out:
         doc = {
-            "scenario": source.key,
+            "scenarios": [s.key for s in sources],
             "method": method,
+            "starts": args.starts,
+            "seed": args.seed,
             "replan_field": ".".join(field) if field is not None else None,
+            "config": config.to_dict(),
             "rows": rows,
+            "trials": trials,
         }
         write_json_atomic(Path(args.out), doc)
+    if args.figure:
+        from anatomap.planner.evaluation.tuning import write_lambda_figure
+
+        print(f"wrote {write_lambda_figure(rows, args.figure, method)}")
     return 0

@@ -10,6 +10,8 @@ sensing world once. Results are written to ``out_dir``:
 
 - ``results.json`` — ``{"config": {...}, "trials": [...]}``;
 - ``summary.md`` — the per-method table (see :mod:`anatomap.planner.evaluation.report`);
+- ``report.html`` — the same as one self-contained interactive page
+  (:mod:`anatomap.planner.evaluation.html_report`);
 - figures (PNG), unless ``figures=False``.
 """
 
@@ -314,10 +316,13 @@ def run_evaluation(
         out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(out / "results.json", doc)
         report.write_summary(out / "summary.md", doc)
+        from anatomap.planner.evaluation.html_report import write_html_report
+
+        write_html_report(out / "report.html", doc)
         if figures:
             report.write_figures(out, doc, sources, config, figure_trial, figure_occupancy)
         if log:
-            log(f"wrote {out / 'results.json'}, {out / 'summary.md'}")
+            log(f"wrote {out / 'results.json'}, {out / 'summary.md'}, {out / 'report.html'}")
     return doc
 
 

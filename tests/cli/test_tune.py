@@ -33,7 +33,16 @@ def runs(monkeypatch) -> list[dict[str, Any]]:
         seen.append(config)
         cfg = EpisodeConfig.from_dict(config)
         return [
-            {"arc_length_mm": cfg.planner.lam + j, "auprc": 0.5, "reached": True} for j in starts
+            {
+                "scenario": source.key,
+                "start_index": j,
+                "seed": seed,
+                "method": methods[0],
+                "arc_length_mm": cfg.planner.lam + j + 1.0,
+                "auprc": 0.5,
+                "reached": True,
+            }
+            for j in starts
         ]
 
     monkeypatch.setattr(tuning, "run_chunk", fake_run_chunk)
@@ -157,8 +166,11 @@ def test_tune_cli_runs_the_method_with_its_threshold(tmp_path: Path, capsys) -> 
     rows = {r["replan_mm"]: r for r in doc["rows"]}
     assert set(rows) == {8.0, 40.0}
     assert {r["replan_field"] for r in doc["rows"]} == {"methods.gain_rate.replan_mm"}
-    # three iterations of about the threshold each: the short one travels less
-    assert rows[8.0]["arc_length_mm_mean"] < rows[40.0]["arc_length_mm_mean"]
+    # three iterations of about the threshold each: the short one travels less (the
+    # trials are unreached, so they have no arc length to the target: rows say so)
+    assert all(r["reached"] == 0 and r["unreached"] == 1 for r in doc["rows"])
+    travelled = {t["replan_mm"]: t["total_length_mm"] for t in doc["trials"]}
+    assert travelled[8.0] < travelled[40.0]
 
     noreplan = [*argv[:4], "ours-noreplan", "--thresholds-mm", "60", "--starts", "1"]
     assert entrypoint.main(noreplan) == 2
