@@ -185,12 +185,19 @@ def straight_line(
     *,
     tree: cKDTree | None = None,
     step_mm: float = 1.0,
+    graph: Graph | None = None,
+    lengths_mm: NDArray[np.floating] | None = None,
 ) -> list[int]:
-    """The straight 3-D segment source→target projected onto the workspace vertices.
+    """The straight 3-D segment source→target projected onto the workspace.
 
-    The segment is sampled every ``step_mm``; each sample is replaced by its nearest
-    workspace vertex; consecutive repeats are dropped. Consecutive vertices of the
-    result need not be graph neighbours (the probe moves straight between them).
+    The segment is sampled every ``step_mm`` and each sample replaced by its nearest
+    workspace vertex (consecutive repeats dropped). With ``graph`` (and its edge
+    ``lengths_mm``) the projection is a path *on the surface*, as in the paper: two
+    consecutive projected vertices that are not neighbours are joined by the shortest
+    surface path between them, and a sample projected onto another component of the
+    workspace (across a hole or a dropped cliff) is skipped, so the probe never cuts
+    across what the other methods must walk around. Without ``graph`` consecutive
+    vertices need not be neighbours (the chord itself).
     """
     pos = np.asarray(positions_mm, dtype=np.float64)
     if tree is None:
@@ -199,10 +206,23 @@ def straight_line(
     n = max(2, int(np.ceil(np.linalg.norm(b - a) / step_mm)) + 1)
     samples = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
     _, idx = tree.query(samples)
+    projected = [int(source)]
+    for v in [*idx.tolist(), int(target)]:
+        if v != projected[-1]:
+            projected.append(int(v))
+    if graph is None:
+        return projected
+    if lengths_mm is None:
+        raise ValueError("straight_line on the surface needs the edge lengths (lengths_mm)")
+    comp = graph.component
     path = [int(source)]
-    for v in idx.tolist():
-        if v != path[-1]:
-            path.append(int(v))
-    if path[-1] != target:
-        path.append(int(target))
+    for v in projected[1:]:
+        u = path[-1]
+        if v == u or comp[v] != comp[u]:
+            continue
+        if any(nb == v for nb, _ in graph.neighbors(u)):
+            path.append(v)
+            continue
+        h = np.linalg.norm(pos - pos[v], axis=1)
+        path += astar(graph, u, v, lengths_mm, h)[1:]
     return path

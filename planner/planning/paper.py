@@ -50,11 +50,20 @@ class DijkstraEI(GoalPlanner):
 
 
 class StraightLine(GoalPlanner):
-    """SL: the straight 3-D segment to the goal, projected onto the workspace vertices."""
+    """SL: the straight 3-D segment to the goal projected onto the surface (the
+    nearest vertex of every sample, consecutive ones joined along the workspace graph,
+    as the paper projects it): a path every step of which is a workspace edge."""
 
     name = "straight-line"
 
     def search(self, ctx: PlanContext, start: int, goal: int) -> list[int]:
+        geo = ctx.geometry
         return straight_line(
-            ctx.geometry.positions_mm, start, goal, tree=ctx.geometry.vertex_tree, step_mm=1.0
+            geo.positions_mm,
+            start,
+            goal,
+            tree=geo.vertex_tree,
+            step_mm=1.0,
+            graph=geo.graph,
+            lengths_mm=geo.edge_lengths_mm,
         )
