@@ -8,6 +8,7 @@ did, 70 jumps in 9 demo trials).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -56,7 +57,7 @@ def test_consecutive_path_vertices_are_neighbours(method: str) -> None:
     for start in (0, 300):
         res = run_episode(scn, method, config=cfg, start_vertex=start, world=world)
         assert len(res.path) > 1
-        jumps = [(u, v) for u, v in zip(res.path, res.path[1:]) if (u, v) not in edges]
+        jumps = [(u, v) for u, v in itertools.pairwise(res.path) if (u, v) not in edges]
         assert not jumps, f"{method} jumped between non-neighbours: {jumps[:5]}"
 
 
@@ -74,7 +75,7 @@ def test_straight_line_chord_is_walked_on_the_surface() -> None:
     src = int(row[np.argmin(pos[row, along])])
     dst = int(row[np.argmax(pos[row, along])])
     chord = straight_line(world.positions_mm, src, dst, tree=world.vertex_tree)
-    assert any((u, v) not in edges for u, v in zip(chord, chord[1:]))  # the bare chord jumps
+    assert any((u, v) not in edges for u, v in itertools.pairwise(chord))  # the bare chord jumps
     walked = straight_line(
         world.positions_mm,
         src,
@@ -84,4 +85,4 @@ def test_straight_line_chord_is_walked_on_the_surface() -> None:
         lengths_mm=world.edge_lengths_mm,
     )
     assert walked[0] == src and walked[-1] == dst
-    assert all((u, v) in edges for u, v in zip(walked, walked[1:]))
+    assert all((u, v) in edges for u, v in itertools.pairwise(walked))
