@@ -172,7 +172,9 @@ def grid_search(
             except ConfigError as exc:
                 raise ConfigError(f"threshold {th:g} mm for {m}: {exc}") from None
         cfgs.append(cfg.to_dict())
-    jobs = [(c, src) for c in range(len(cells)) for src in sources]
+    # Scenario-major: consecutive jobs share a scenario, so a worker builds each
+    # scenario's sensing world once (the world cache holds only a few).
+    jobs = [(c, src) for src in sources for c in range(len(cells))]
     bar = tqdm(total=len(jobs) * starts, desc="grid", unit="trial", disable=not progress)
     per_cell: list[list[dict[str, Any]]] = [[] for _ in cells]
     if executor is None:
