@@ -373,6 +373,13 @@ class EpisodeConfig(_Section):
         except ValidationError as exc:
             raise ConfigError(format_validation_error(exc)) from None
 
+    def overlay(self, data: dict[str, Any]) -> EpisodeConfig:
+        """This config with the JSON form ``data`` laid over it (fields ``data`` omits
+        keep this config's values), validated as :meth:`from_dict` validates."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"config must be an object, got {type(data).__name__}")
+        return EpisodeConfig.from_dict(_merge(self.to_dict(), data))
+
     def replace(self, **sections: Any) -> EpisodeConfig:
         """Copy with some fields of some sections replaced, validated:
         ``replace(planner={"lam": 0})``, ``replace(methods={"gain_rate": {"replan_mm": 20}})``."""

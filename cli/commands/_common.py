@@ -36,6 +36,15 @@ __all__ = ["add_config_args", "config_from_args", "parse_set"]
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
+    from anatomap.planner.config import PRESETS
+
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="start from a named configuration instead of the defaults (paper: the first "
+        "version's solver, which reproduces its published numbers); --config and --set "
+        "apply on top",
+    )
     p.add_argument(
         "--config",
         metavar="FILE",
@@ -55,8 +64,11 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> EpisodeConfig:
-    """``--config``, then each ``--set`` in order, then ``--stop``; all validated."""
-    config = EpisodeConfig()
+    """``--preset``, then ``--config``, then each ``--set`` in order, then ``--stop``; all
+    validated."""
+    from anatomap.planner.config import preset
+
+    config = preset(args.preset) if getattr(args, "preset", None) else EpisodeConfig()
     if getattr(args, "config", None):
         path = Path(args.config)
         try:
@@ -66,7 +78,8 @@ def config_from_args(args: argparse.Namespace) -> EpisodeConfig:
         except ValueError as exc:
             raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
         try:
-            config = EpisodeConfig.from_dict(data)
+            # Omitted fields keep the defaults (or the preset's values).
+            config = config.overlay(data)
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
     for item in getattr(args, "set", None) or []:
