@@ -22,7 +22,14 @@ from anatomap.pipeline.errors import InputError
 from anatomap.pipeline.provenance import PIPELINE_VERSION, file_record, scenario_id_for
 from anatomap.pipeline.surface import liver_mask, liver_surface
 from anatomap.pipeline.tumors import sample_points, tumor_components
-from anatomap.pipeline.validation import MAX_VOXELS, LoadedPair, check_image, load_pair
+from anatomap.pipeline.validation import (
+    MAX_VOXELS,
+    LoadedPair,
+    Plausibility,
+    check_image,
+    check_scenario_plausible,
+    load_pair,
+)
 from anatomap.pipeline.workspace import WorkspaceParams, anterior_workspace
 from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
 from anatomap.planner.geometry.cone import Cone
@@ -146,7 +153,12 @@ class IngestResult:
 
 
 def build_scenario(
-    pair: LoadedPair, scenario_id: str, *, params: IngestParams, meta: dict[str, Any]
+    pair: LoadedPair,
+    scenario_id: str,
+    *,
+    params: IngestParams,
+    meta: dict[str, Any],
+    plausibility: Plausibility | None = None,
 ) -> Scenario:
     """Mesh, workspace, tumors and anatomy region of a validated pair.
 
@@ -211,6 +223,9 @@ def build_scenario(
         anatomy = evaluation_region(truth0, ws, cone, eval_spacing_mm=params.eval_spacing_mm)
     except ValueError as exc:
         raise InputError(f"{seg}: {exc}") from exc
+    check_scenario_plausible(
+        seg, len(anatomy.eval_points_mm), ws.n_vertices, grid_mm, plausibility or Plausibility()
+    )
 
     rng = np.random.default_rng([int(params.seed), 0x7E57])
     tumors: list[Tumor] = []
@@ -303,6 +318,7 @@ def ingest_pair(
     *,
     case_id: str | None = None,
     params: IngestParams | None = None,
+    plausibility: Plausibility | None = None,
 ) -> IngestResult:
     """Validate, convert and store one pair; a no-op when the store already has it.
 
@@ -312,6 +328,8 @@ def ingest_pair(
     store : path — the scenario store (``<store>/<id>/``).
     case_id : str, optional — id prefix (default from the file name, e.g. ``lits-3``).
     params : IngestParams, optional
+    plausibility : Plausibility, optional — limits on the anatomy (default
+        :class:`~anatomap.pipeline.validation.Plausibility`).
 
     Raises
     ------
@@ -345,6 +363,7 @@ def ingest_pair(
         case.segmentation_path,
         spacing_mm=params.spacing_mm,
         max_voxels=params.max_voxels,
+        plausibility=plausibility,
     )
     meta = {
         "source": "ct",
@@ -357,6 +376,6 @@ def ingest_pair(
             "half_angle_deg": params.sensor_half_angle_deg,
         },
     }
-    scn = build_scenario(pair, scenario_id, params=params, meta=meta)
+    scn = build_scenario(pair, scenario_id, params=params, meta=meta, plausibility=plausibility)
     path = save_scenario(scn, store)
     return IngestResult(scenario_id, path, False, time.perf_counter() - t0, scn.counts())

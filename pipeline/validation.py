@@ -14,6 +14,12 @@ headers of both files have passed):
 6. the segmentation holds only the labels {0, 1, 2} and some liver (label ≥ 1);
 7. the volume's intensities are finite.
 
+Plausibility (:class:`Plausibility`, configurable limits): the image has enough slices
+along every axis to hold an organ, its intensities are of a real (integer or float) data
+type, and the liver (labels 1 + 2) has at least a minimum volume and extent along every
+axis. :func:`check_scenario_plausible` applies the rest once the scenario is built
+(evaluation points, workspace resolution against its vertex count).
+
 Every failure raises :class:`~anatomap.pipeline.errors.InputError` naming the file.
 """
 
@@ -33,7 +39,14 @@ from numpy.typing import NDArray
 
 from anatomap.pipeline.errors import InputError
 
-__all__ = ["LoadedPair", "check_image", "load_pair"]
+__all__ = [
+    "LoadedPair",
+    "Plausibility",
+    "check_image",
+    "check_plausible_header",
+    "check_scenario_plausible",
+    "load_pair",
+]
 
 #: Largest image accepted by default (voxels); LiTS' largest is 512 × 512 × 987.
 MAX_VOXELS = 1_000_000_000
@@ -41,6 +54,95 @@ MAX_VOXELS = 1_000_000_000
 SPACING_RANGE_MM = (0.05, 20.0)
 _GZIP_MAX_RATIO = 1032  # deflate cannot compress better than ~1032:1
 _READ_ERRORS = (OSError, EOFError, zlib.error, ValueError, gzip.BadGzipFile, MemoryError)
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """What an ingested anatomy must have for a probe to map it (documented defaults,
+    set for real LiTS/MSD livers, which are 0.9-3 litres and 15-25 cm across, and the
+    phantoms: a small phantom liver still holds tens of cm³).
+
+    Attributes
+    ----------
+    min_slices : int — fewest voxels along every image axis.
+    min_organ_cm3 : float — smallest liver volume (labels 1 + 2).
+    min_organ_extent_mm : float — smallest liver extent along every world axis.
+    min_eval_points : int — fewest evaluation points in the sensor's reach.
+    min_workspace_spacing_mm : float — finest workspace grid: a workspace of N vertices
+        spaced this finely covers N · spacing² of surface (3600 vertices at 0.75 mm:
+        20 cm²); finer means the surface is too small for the vertex count.
+    """
+
+    min_slices: int = 8
+    min_organ_cm3: float = 20.0
+    min_organ_extent_mm: float = 25.0
+    min_eval_points: int = 200
+    min_workspace_spacing_mm: float = 0.75
+
+
+#: Data types whose values are real numbers (kind: signed, unsigned, float).
+_REAL_KINDS = "iuf"
+
+
+def check_plausible_header(path: Path, img: Any, limits: Plausibility) -> None:
+    """Enough slices along every axis, and a real-valued data type (no voxel data read)."""
+    shape = tuple(int(n) for n in img.header.get_data_shape()[:3])
+    if min(shape) < limits.min_slices:
+        raise InputError(
+            f"{path}: image shape {list(shape)} is too thin to hold an organ: every axis "
+            f"needs at least {limits.min_slices} voxels (slices)"
+        )
+    dtype = np.dtype(img.header.get_data_dtype())
+    if dtype.kind not in _REAL_KINDS or dtype.fields is not None:
+        raise InputError(
+            f"{path}: data type {dtype} is not a real-valued intensity or label type "
+            "(expected integers or floats, not complex, RGB or structured values)"
+        )
+
+
+def _check_plausible_organ(
+    path: Path, labels: NDArray[np.uint8], affine: NDArray[np.float64], limits: Plausibility
+) -> None:
+    organ = labels >= 1
+    n = int(np.count_nonzero(organ))
+    voxel_mm3 = float(abs(np.linalg.det(affine[:3, :3])))
+    cm3 = n * voxel_mm3 / 1000.0
+    if cm3 < limits.min_organ_cm3:
+        raise InputError(
+            f"{path}: the liver (labels 1 and 2) is {n} voxels = {cm3:.3g} cm³; at least "
+            f"{limits.min_organ_cm3:g} cm³ is needed for a scenario a probe can map"
+        )
+    idx = [np.flatnonzero(organ.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    lo = np.array([i[0] for i in idx], dtype=np.float64) - 0.5
+    hi = np.array([i[-1] for i in idx], dtype=np.float64) + 0.5
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
+    world = corners @ affine[:3, :3].T
+    extent = world.max(axis=0) - world.min(axis=0)
+    if extent.min() < limits.min_organ_extent_mm:
+        raise InputError(
+            f"{path}: the liver spans {np.round(extent, 1).tolist()} mm (x, y, z); every "
+            f"axis needs at least {limits.min_organ_extent_mm:g} mm"
+        )
+
+
+def check_scenario_plausible(
+    path: Path, n_eval_points: int, n_vertices: int, grid_mm: float, limits: Plausibility
+) -> None:
+    """Checks on a built scenario (raise :class:`InputError` naming ``path``)."""
+    if n_eval_points < limits.min_eval_points:
+        raise InputError(
+            f"{path}: only {n_eval_points} evaluation points lie in the sensor's reach; at "
+            f"least {limits.min_eval_points} are needed (the liver is too small or too far "
+            "from its anterior surface)"
+        )
+    if grid_mm < limits.min_workspace_spacing_mm:
+        raise InputError(
+            f"{path}: the anterior surface is too small for a {n_vertices}-vertex workspace "
+            f"(grid spacing {grid_mm:.3g} mm, at least {limits.min_workspace_spacing_mm:g} mm "
+            "needed)"
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -248,6 +350,7 @@ def load_pair(
     spacing_mm: tuple[float, float, float] | None = None,
     max_voxels: int = MAX_VOXELS,
     atol_mm: float = 1e-3,
+    plausibility: Plausibility | None = None,
 ) -> LoadedPair:
     """Validate the pair (see the module docstring) and load the segmentation.
 
@@ -262,6 +365,8 @@ def load_pair(
         Reject images with more voxels than this before reading any data.
     atol_mm : float
         Tolerance when comparing the two affines.
+    plausibility : Plausibility, optional
+        Limits on slices, data types and the liver's size (default :class:`Plausibility`).
 
     Raises
     ------
@@ -273,6 +378,9 @@ def load_pair(
     simg = check_image(spath, max_voxels=max_voxels)
     vshape = tuple(int(n) for n in vimg.header.get_data_shape()[:3])
     sshape = tuple(int(n) for n in simg.header.get_data_shape()[:3])
+    limits = plausibility or Plausibility()
+    check_plausible_header(vpath, vimg, limits)
+    check_plausible_header(spath, simg, limits)
     vaff, warnings = _geometry(vpath, vimg, spacing_mm)
     saff, swarn = _geometry(spath, simg, spacing_mm)
     if vshape != sshape:
@@ -283,6 +391,7 @@ def load_pair(
         )
     _check_intensities(vpath, vimg, vshape)
     labels = _labels(spath, simg, sshape)
+    _check_plausible_organ(spath, labels, saff, limits)
     header = {
         "volume": _header_summary(vpath, vimg, vaff),
         "segmentation": _header_summary(spath, simg, saff),

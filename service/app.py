@@ -2,7 +2,8 @@
 
 ``create_app(settings)`` builds the job store and dispatcher, installs the error mapping
 and one router per resource. With API tokens configured every route but ``/health`` —
-the OpenAPI document and the docs page included — requires a bearer token.
+the OpenAPI document and the docs page included — requires a bearer token, checked by
+:class:`~anatomap.service.guard.RequestGuard` before any body is read.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from fastapi.responses import HTMLResponse
 from anatomap.service.deps import require_token
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import install_error_handlers
+from anatomap.service.guard import RequestGuard
 from anatomap.service.jobstore import JobStore
 from anatomap.service.routers import health, jobs, scenarios
 from anatomap.service.settings import Settings
@@ -60,6 +62,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.dispatcher = dispatcher
     install_error_handlers(app)
     app.add_middleware(ServerTiming)
+    app.add_middleware(
+        RequestGuard,
+        tokens=settings.tokens,
+        max_body_bytes=settings.max_body_bytes,
+        routes=lambda: app.routes,
+    )
     protected = [Depends(require_token)]
     unauthorized: dict[int | str, dict[str, Any]] = {
         401: {"description": "missing or wrong bearer token (when tokens are configured)"}

@@ -3,9 +3,10 @@
 It runs as one asyncio task in the server. Every blocking step (SQLite, fsync'd event
 appends) goes through :func:`asyncio.to_thread`; the jobs themselves run in worker
 processes (:func:`anatomap.service.worker.run_job`) on a ``concurrent.futures.Executor``: a local
-``ProcessPoolExecutor`` (spawned processes, ``settings.workers`` of them) or, when
-``settings.scheduler`` is set, a Dask cluster's executor. At most ``settings.workers``
-jobs are in flight either way.
+:class:`~anatomap.service.pool.LocalPool` (``settings.workers`` processes, each of which
+can be stopped on cancel or timeout and replaced) or, when ``settings.scheduler`` is
+set, a Dask cluster's executor. At most ``settings.workers`` jobs are in flight either
+way.
 
 Durability. A state change is appended to the job's event log *before* the database
 records it; :func:`recover` (at start-up) reconciles the two, so a crash between them
@@ -18,18 +19,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import multiprocessing
 import re
 import shutil
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import Executor, Future
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from anatomap.service.eventlog import append_event, is_terminal, read_events, repair
 from anatomap.service.jobfiles import JOB_ID_PATTERN, JobFiles
 from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.pool import LocalPool
 from anatomap.service.settings import Settings
-from anatomap.service.worker import init_worker, run_job, warm
+from anatomap.service.worker import log_internal_error, run_job
 
 __all__ = ["Dispatcher", "recover"]
 
@@ -138,11 +139,15 @@ class Dispatcher:
                 self._client = Client(self.settings.scheduler)
             executor: Executor = self._client.get_executor()
             return executor
-        return ProcessPoolExecutor(
-            max_workers=self.settings.workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=init_worker,
+        pool = LocalPool(
+            self.settings.workers,
+            pidfile=self.settings.worker_pidfile,
+            memory_mb=self.settings.worker_memory_mb,
+            job_timeout_s=self.settings.job_timeout_s,
+            cancel_grace_s=self.settings.cancel_grace_s,
         )
+        pool.start()
+        return pool
 
     async def start(self) -> None:
         self._loop_ref = asyncio.get_running_loop()
@@ -150,9 +155,6 @@ class Dispatcher:
         if any(counts.values()):
             log.warning("recovered jobs after restart: %s", counts)
         self._executor = await asyncio.to_thread(self._make_executor)
-        if isinstance(self._executor, ProcessPoolExecutor):
-            for _ in range(self.settings.workers):  # spawn and import ahead of the first job
-                self._executor.submit(warm)
         self._task = asyncio.create_task(self._loop(), name="anatomap-dispatcher")
 
     async def stop(self) -> None:
@@ -167,11 +169,9 @@ class Dispatcher:
         self._running.clear()
         for job_id in running:
             await asyncio.to_thread(self._requeue_on_shutdown, job_id)
-        if isinstance(self._executor, ProcessPoolExecutor):
+        if isinstance(self._executor, LocalPool):
             # Do not wait for running jobs (they are re-queued): stop the workers.
-            for process in list(getattr(self._executor, "_processes", {}).values()):
-                process.terminate()
-            self._executor.shutdown(wait=False, cancel_futures=True)
+            await asyncio.to_thread(self._executor.shutdown, True)
         elif self._executor is not None:  # Dask's ClientExecutor: no cancel_futures
             self._executor.shutdown(wait=False)
         if self._client is not None:
@@ -226,6 +226,7 @@ class Dispatcher:
             "job_dir": str(files.dir),
             "store_dir": str(self.settings.scenario_store),
             "attempt": job.attempts,
+            "errors_log": str(self.settings.errors_log),
         }
         assert self._executor is not None
         try:
@@ -254,7 +255,15 @@ class Dispatcher:
                 await asyncio.to_thread(self._after_crash, job, f"worker process died: {exc}")
                 return
             except Exception as exc:
-                outcome = {"state": "failed", "error": f"worker error: {exc!r}", "summary": None}
+                error_id = log_internal_error(
+                    {"id": job.id, "errors_log": str(self.settings.errors_log)}, exc
+                )
+                outcome = {
+                    "state": "failed",
+                    "error": f"internal error {error_id} ({type(exc).__name__}); the server "
+                    "log holds the details under this id",
+                    "summary": None,
+                }
             if outcome["state"] == "abandoned":
                 return
             await asyncio.to_thread(
@@ -291,8 +300,4 @@ class Dispatcher:
             _record(self.settings, self.store, current, "failed", reason)
 
     async def _replace_pool(self) -> None:
-        if isinstance(self._executor, ProcessPoolExecutor) and getattr(
-            self._executor, "_broken", False
-        ):
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = await asyncio.to_thread(self._make_executor)
+        """A local pool replaces its own dead workers; a Dask executor needs nothing."""

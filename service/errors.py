@@ -101,11 +101,14 @@ async def _handle(request: Request, exc: Exception) -> JSONResponse:
     headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
     if status == 429:
         headers = {"Retry-After": "1"}
-    return JSONResponse(
-        {"detail": safe_text(str(exc)), "error": type(exc).__name__},
-        status_code=status,
-        headers=headers,
-    )
+    body: dict[str, Any] = {"detail": safe_text(str(exc)), "error": type(exc).__name__}
+    field = getattr(exc, "field", None)
+    if isinstance(field, str) and status == 422:
+        parts: list[str | int] = ["body", *field.split(".")]
+        body["errors"] = [
+            {"loc": parts, "field": field, "type": "work_limit", "msg": safe_text(str(exc), 300)}
+        ]
+    return JSONResponse(body, status_code=status, headers=headers)
 
 
 def _loc_part(part: Any) -> str | int:

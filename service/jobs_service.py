@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.budget import ScenarioSize, check_work
 from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
 from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import read_manifest, scenario_dir
@@ -18,12 +18,11 @@ from anatomap.service.eventlog import append_event
 from anatomap.service.jobfiles import JobFiles
 from anatomap.service.jobstore import Job, JobStore
 from anatomap.service.models import JobCreate, JobPublic, Progress
-from anatomap.service.settings import Settings
+from anatomap.service.settings import LIMIT_ENV, Settings
 
 __all__ = ["cancel", "enqueue", "get_job", "manifest_of", "public_job", "sense_params"]
 
-_MIN_LATTICE_MM = 0.5
-_INTERNAL_PARAMS = frozenset({"upload_dir", "volume_name", "segmentation_name"})
+_INTERNAL_PARAMS = frozenset({"upload_dir", "volume_name", "segmentation_name", "plausibility"})
 
 
 def manifest_of(settings: Settings, scenario_id: str) -> dict[str, Any]:
@@ -58,8 +57,15 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
         raise ConfigError(
             f"map.hinges has {hinges} hinges; this server allows at most {settings.max_hinges}"
         )
-    n_vertices = int(manifest.get("counts", {}).get("vertices", 0))
-    _check_work(settings, config, manifest, n_vertices)
+    try:
+        size = ScenarioSize.from_manifest(manifest)
+    except (KeyError, TypeError, ValueError):
+        raise ScenarioError(
+            f"scenario {body.scenario_id!r} has no usable anatomy_box_mm in its manifest; "
+            "its work cannot be bounded"
+        ) from None
+    check_work(config, size, settings.work_limits(), body.method, names=LIMIT_ENV)
+    n_vertices = size.n_vertices
     if body.start_vertex is not None and body.start_vertex >= n_vertices:
         raise ConfigError(
             f"start_vertex {body.start_vertex} is out of range: scenario "
@@ -72,39 +78,6 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
         "seed": body.seed,
         "config": json.loads(json.dumps(config.to_dict())),
     }
-
-
-def _check_work(
-    settings: Settings, config: EpisodeConfig, manifest: dict[str, Any], n_vertices: int
-) -> None:
-    """Refuse parameters whose sensing geometry would not fit a worker: the query lattice
-    over the scenario's anatomy box, and vertex × cone × lattice pairs (an estimate from
-    the cone volume) — these set the memory and time of a job."""
-    lattice = config.map.lattice_mm
-    if lattice < _MIN_LATTICE_MM:
-        raise ConfigError(f"map.lattice_mm must be at least {_MIN_LATTICE_MM} mm on this server")
-    try:
-        lo, hi = (list(map(float, corner)) for corner in manifest["anatomy_box_mm"])
-        size = [max(h - low, 0.0) for low, h in zip(lo, hi, strict=True)]
-    except (KeyError, TypeError, ValueError):
-        return  # no box in the manifest: the planner will say what is wrong
-    points = math.prod(math.ceil(d / lattice) for d in size)
-    if points > settings.max_lattice_points:
-        raise ConfigError(
-            f"map.lattice_mm = {lattice} gives {points} lattice points over this scenario's "
-            f"anatomy box; this server allows {settings.max_lattice_points} (use a coarser "
-            "lattice)"
-        )
-    depth = config.sensor.depth_mm
-    cone_mm3 = math.pi * (depth * config.sensor.tan_half_angle) ** 2 * depth / 3.0
-    pairs = n_vertices * min(cone_mm3, math.prod(size)) / lattice**3
-    if pairs > settings.max_sensing_pairs:
-        raise ConfigError(
-            f"sensor depth {depth} mm / half-angle {config.sensor.half_angle_deg}° with "
-            f"map.lattice_mm = {lattice} means about {pairs:.3g} pose-point pairs on this "
-            f"scenario; this server allows {settings.max_sensing_pairs:.3g} (use a smaller "
-            "cone or a coarser lattice)"
-        )
 
 
 def enqueue(
@@ -159,8 +132,9 @@ def cancel(settings: Settings, store: JobStore, job: Job) -> Job:
     raise JobConflict(f"job {job.id} is already {job.state}; nothing to cancel")
 
 
-def _progress(files: JobFiles) -> Progress:
-    """The latest iteration event, read from the end of the event log."""
+def _progress(files: JobFiles, attempt: int) -> Progress:
+    """The latest iteration event of the current attempt, read from the end of the event
+    log (a restarted job shows no progress until its new attempt reports some)."""
     try:
         with open(files.events, "rb") as f:
             f.seek(0, 2)
@@ -174,7 +148,12 @@ def _progress(files: JobFiles) -> Progress:
             event = json.loads(raw)
         except ValueError:
             continue
-        if isinstance(event, dict) and event.get("type") == "iteration":
+        if not isinstance(event, dict):
+            continue
+        kind, current = event.get("type"), event.get("attempt") == attempt
+        if kind == "state" and event.get("state") == "running" and current:
+            break  # the current attempt started here: nothing older counts
+        if kind == "iteration" and current:
             return Progress(
                 iteration=event.get("iteration"),
                 arc_length_mm=event.get("arc_length_mm"),
@@ -208,7 +187,7 @@ def public_job(settings: Settings, job: Job) -> JobPublic:
         attempts=job.attempts,
         cancel_requested=job.cancel_requested,
         error=job.error,
-        progress=_progress(files),
+        progress=_progress(files, job.attempts),
         timings=timings,
         summary=job.summary,
         links=links,

@@ -73,6 +73,8 @@ class JobCreate(_Model):
     ``seed``.
     """
 
+    model_config = ConfigDict(extra="forbid", strict=True)
+
     scenario_id: str = Field(pattern=SCENARIO_ID_PATTERN, examples=["synthetic-0"])
     method: str = Field(
         "ours",

@@ -11,7 +11,20 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["Settings"]
+from anatomap.pipeline.validation import Plausibility
+from anatomap.planner.budget import WorkLimits
+
+__all__ = ["LIMIT_ENV", "Settings"]
+
+#: How each work limit is configured (named in 422 messages).
+LIMIT_ENV = {
+    "max_lattice_points": "ANATOMAP_MAX_LATTICE_POINTS",
+    "max_sensing_pairs": "ANATOMAP_MAX_SENSING_PAIRS",
+    "max_kernel_offsets": "ANATOMAP_MAX_KERNEL_OFFSETS",
+    "max_steps_per_iteration": "ANATOMAP_MAX_STEPS_PER_ITERATION",
+    "max_bytes": "ANATOMAP_MAX_JOB_BYTES",
+    "max_ops": "ANATOMAP_MAX_JOB_OPS",
+}
 
 
 class Settings(BaseSettings):
@@ -61,6 +74,64 @@ class Settings(BaseSettings):
     max_sensing_pairs: float = Field(
         default=5e7, gt=0, description="Cap on a job's estimated vertex × cone-point pairs."
     )
+    max_kernel_offsets: float = Field(
+        default=20_000,
+        gt=0,
+        description="Cap on the hinge offsets a job's map features try per lattice point "
+        "(map.length_scale_factor × map.truncate in hinge spacings, cubed).",
+    )
+    max_steps_per_iteration: float = Field(
+        default=20_000,
+        gt=0,
+        description="Cap on a job's sensing steps between map updates (replan_mm / step_mm).",
+    )
+    max_job_bytes: float = Field(
+        default=3e9,
+        gt=0,
+        description="Cap on a job's estimated peak memory (bytes; anatomap.planner.budget).",
+    )
+    max_job_ops: float = Field(
+        default=1e12,
+        gt=0,
+        description="Cap on a job's estimated operations over the whole episode.",
+    )
+    worker_memory_mb: int = Field(
+        default=6144,
+        ge=0,
+        description="Address-space limit of each local worker (RLIMIT_AS, MB); a job that "
+        "needs more fails with the reason. 0: no limit.",
+    )
+    job_timeout_s: float = Field(
+        default=3600.0,
+        gt=0,
+        description="Wall-clock limit of one job run; past it the worker is stopped and the "
+        "job failed with the reason.",
+    )
+    cancel_grace_s: float = Field(
+        default=2.0,
+        ge=0,
+        description="After DELETE, how long a running job may take to stop at its next "
+        "iteration before its worker is stopped (and replaced).",
+    )
+    max_body_bytes: int = Field(
+        default=1024 * 1024,
+        gt=0,
+        description="Largest JSON request body (413 beyond); uploads have max_upload_bytes.",
+    )
+    ingest_min_slices: int = Field(
+        default=8, gt=0, description="Fewest image slices along any axis an upload may have."
+    )
+    ingest_min_organ_cm3: float = Field(
+        default=20.0, gt=0, description="Smallest liver (labels 1 + 2) an upload may hold (cm³)."
+    )
+    ingest_min_organ_extent_mm: float = Field(
+        default=25.0,
+        gt=0,
+        description="Smallest liver extent along every axis of an upload (mm).",
+    )
+    ingest_min_eval_points: int = Field(
+        default=200, gt=0, description="Fewest evaluation points an ingested scenario may have."
+    )
     poll_interval_s: float = Field(
         default=0.1, gt=0, description="How often SSE and MCAP tails poll."
     )
@@ -80,6 +151,32 @@ class Settings(BaseSettings):
     @property
     def uploads_dir(self) -> Path:
         return self.data_dir / "uploads"
+
+    @property
+    def errors_log(self) -> Path:
+        return self.data_dir / "errors.log"
+
+    @property
+    def worker_pidfile(self) -> Path:
+        return self.data_dir / "workers.json"
+
+    def work_limits(self) -> WorkLimits:
+        return WorkLimits(
+            max_lattice_points=self.max_lattice_points,
+            max_sensing_pairs=self.max_sensing_pairs,
+            max_kernel_offsets=self.max_kernel_offsets,
+            max_steps_per_iteration=self.max_steps_per_iteration,
+            max_bytes=self.max_job_bytes,
+            max_ops=self.max_job_ops,
+        )
+
+    def plausibility(self) -> Plausibility:
+        return Plausibility(
+            min_slices=self.ingest_min_slices,
+            min_organ_cm3=self.ingest_min_organ_cm3,
+            min_organ_extent_mm=self.ingest_min_organ_extent_mm,
+            min_eval_points=self.ingest_min_eval_points,
+        )
 
     @property
     def tokens(self) -> tuple[str, ...]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,13 @@ _CHUNK = 1 << 20
 
 
 async def sse_events(
-    files: JobFiles, store: JobStore, job_id: str, after: int, poll_s: float
+    files: JobFiles,
+    store: JobStore,
+    job_id: str,
+    after: int,
+    poll_s: float,
+    *,
+    disconnected: Callable[[], Awaitable[bool]] | None = None,
 ) -> AsyncIterator[bytes]:
     """Every event after id ``after``, then new ones as they are appended, until the job's
     terminal state event, as ``text/event-stream`` bytes. Event ids are line numbers of
@@ -50,6 +56,8 @@ async def sse_events(
         if events:
             idle_s = quiet_s = 0.0
             continue
+        if disconnected is not None and await disconnected():
+            return
         idle_s += poll_s
         quiet_s += poll_s
         if quiet_s >= _KEEPALIVE_S:

@@ -131,7 +131,8 @@ class _Receiver:
 async def receive_pair(request: Request, dest: Path, *, max_bytes: int) -> UploadedPair:
     """Stream the multipart body of ``request`` into ``dest`` (created; removed on error)."""
     length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > max_bytes:
+    length = (length or "").strip()
+    if length.isascii() and length.isdigit() and int(length) > max_bytes:
         raise UploadTooLarge(f"upload of {int(length)} bytes exceeds the limit of {max_bytes}")
     content_type, options = parse_options_header(request.headers.get("content-type", ""))
     if content_type != b"multipart/form-data" or not options.get(b"boundary"):

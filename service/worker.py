@@ -9,13 +9,16 @@ replays it. The worker stops at the next iteration when the job's ``cancel`` fla
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import dataclasses
 import os
 import shutil
 import signal
 import sys
+import time
 import traceback
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +26,7 @@ from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
 from anatomap.service.eventlog import append_event
 from anatomap.service.jobfiles import JobFiles, write_json_atomic
 
-__all__ = ["init_worker", "run_job", "warm"]
+__all__ = ["init_worker", "log_internal_error", "run_job", "warm"]
 
 Outcome = dict[str, Any]
 
@@ -79,13 +82,44 @@ def run_job(spec: dict[str, Any]) -> Outcome:
         return _failed(f"unknown job kind {spec['kind']!r}")
     except _Stop as stop:
         return {"state": stop.state, "error": _stop_reason(stop.state), "summary": None}
+    except MemoryError:
+        limit = os.environ.get("ANATOMAP_WORKER_MEMORY_MB")
+        where = f" of {limit} MB (ANATOMAP_WORKER_MEMORY_MB)" if limit else ""
+        outcome = _failed(
+            f"out of memory: the job needed more than the worker memory limit{where}; "
+            "use a coarser map.lattice_mm, fewer map.hinges or a smaller sensor cone"
+        )
+        outcome["exit_after"] = True  # the process may be in a bad state: replace it
+        return outcome
     except Exception as exc:
         from anatomap.planner.errors import AnatomapError
 
         if isinstance(exc, AnatomapError):
             return _failed(_hide_paths(str(exc), spec))
-        tb = traceback.format_exc(limit=8)
-        return _failed(f"internal error: {type(exc).__name__}: {exc}\n{tb}")
+        error_id = log_internal_error(spec, exc)
+        return _failed(
+            f"internal error {error_id} ({type(exc).__name__}); the server log holds the "
+            "details under this id"
+        )
+
+
+def log_internal_error(spec: dict[str, Any], exc: BaseException) -> str:
+    """Record an unexpected exception with its traceback in ``<data>/errors.log`` (never
+    sent to the client) and one line in the server log; returns the error id."""
+    error_id = uuid.uuid4().hex[:12]
+    detail = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+    errors_log = spec.get("errors_log")
+    if errors_log:
+        with contextlib.suppress(OSError), open(errors_log, "a", encoding="utf-8") as f:
+            f.write(f"--- error {error_id} job {spec.get('id')} at {time.time():.3f}\n")
+            f.write(detail)
+    print(
+        f"anatomap worker: job {spec.get('id')} failed with internal error {error_id}: "
+        f"{type(exc).__name__} (details in errors.log)",
+        file=sys.stderr,
+        flush=True,
+    )
+    return error_id
 
 
 def _hide_paths(message: str, spec: dict[str, Any]) -> str:
@@ -97,6 +131,10 @@ def _hide_paths(message: str, spec: dict[str, Any]) -> str:
             name = params.get(f"{field}_name")
             if name:
                 message = message.replace(str(Path(upload_dir) / name), filename)
+        message = message.replace(str(upload_dir), "<upload>")
+    for key, shown in (("store_dir", "<store>"), ("job_dir", "<job>")):
+        if spec.get(key):
+            message = message.replace(str(spec[key]), shown)
     return message
 
 
@@ -132,6 +170,7 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
     should_stop = _checker(files, attempt)
     if (state := should_stop()) is not None:
         raise _Stop(state)
+    _drop_other_attempts(files, attempt)
     scenario = _load(scenario_dir(spec["store_dir"], params["scenario_id"]))
     config = EpisodeConfig.from_dict(params.get("config") or {})
     mcap_path = files.mcap_attempt(attempt)
@@ -183,6 +222,17 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
     return {"state": "succeeded", "error": None, "summary": summarize(data)}
 
 
+def _drop_other_attempts(files: JobFiles, attempt: int) -> None:
+    """A retried job starts clean: earlier attempts' MCAP logs and size sidecars go."""
+    from anatomap.service.mcaplog import size_path
+
+    files.mcap.unlink(missing_ok=True)
+    for path in files.dir.glob("log-*.mcap"):
+        if path != files.mcap_attempt(attempt):
+            path.unlink(missing_ok=True)
+            size_path(path).unlink(missing_ok=True)
+
+
 # (scenario directory, content hash) -> Scenario, least recently used evicted first.
 _SCENARIOS: BoundedCache[tuple[str, str], Any] = BoundedCache(SCENARIO_CACHE_SIZE)
 
@@ -218,6 +268,7 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
 
 def _run_ingest(spec: dict[str, Any], files: JobFiles) -> Outcome:
     from anatomap.pipeline.ingest import ingest_pair
+    from anatomap.pipeline.validation import Plausibility
 
     params = spec["params"]
     upload_dir = Path(params["upload_dir"])
@@ -227,6 +278,7 @@ def _run_ingest(spec: dict[str, Any], files: JobFiles) -> Outcome:
             upload_dir / params["segmentation_name"],
             spec["store_dir"],
             case_id=params.get("case_id"),
+            plausibility=Plausibility(**(params.get("plausibility") or {})),
         )
     finally:
         shutil.rmtree(upload_dir, ignore_errors=True)

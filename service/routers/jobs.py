@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import re
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Header, Path, Query, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 
 from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
@@ -96,10 +97,14 @@ def cancel_job(
     return public_job(settings, job)
 
 
+_EVENT_ID = re.compile(r"[0-9]{1,18}")
+
+
 def _after(last_event_id: str | None) -> int:
-    if last_event_id is not None and last_event_id.strip().isdigit():
-        return int(last_event_id.strip())
-    return -1
+    """The event id to resume after; anything but ASCII digits (Unicode digits, signs,
+    huge numbers, garbage) means "from the start", as the SSE spec treats bad ids."""
+    text = (last_event_id or "").strip()
+    return int(text) if _EVENT_ID.fullmatch(text) else -1
 
 
 _SSE_DOC = {
@@ -113,6 +118,7 @@ _SSE_DOC = {
 
 @router.get("/{job_id}/events", response_class=StreamingResponse, responses=_SSE_DOC)
 async def job_events(
+    request: Request,
     job: JobDep,
     settings: SettingsDep,
     store: JobStoreDep,
@@ -121,7 +127,14 @@ async def job_events(
     """Server-Sent Events: ``state`` events and one ``iteration`` event per planning
     iteration; ids are event-log line numbers (resume with ``Last-Event-ID``)."""
     files = JobFiles.of(settings.jobs_dir, job.id)
-    body = sse_events(files, store, job.id, _after(last_event_id), settings.poll_interval_s)
+    body = sse_events(
+        files,
+        store,
+        job.id,
+        _after(last_event_id),
+        settings.poll_interval_s,
+        disconnected=request.is_disconnected,
+    )
     return StreamingResponse(
         body,
         media_type="text/event-stream",

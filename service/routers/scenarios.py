@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import shutil
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Request
 from fastapi.responses import FileResponse
 
+from anatomap.pipeline.validation import Plausibility
 from anatomap.planner.errors import AnatomapError, ScenarioNotFound
 from anatomap.planner.scenario import list_scenarios, scenario_dir, validate_scenario_id
 from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
@@ -130,8 +132,10 @@ async def upload_scenario(
         case_id = pair.fields.get("case_id") or None
         if case_id is not None:
             validate_scenario_id(case_id)
-        await asyncio.to_thread(_check_headers, pair)
+        limits = settings.plausibility()
+        await asyncio.to_thread(_check_headers, pair, limits)
         params = {
+            "plausibility": dataclasses.asdict(limits),
             "upload_dir": str(pair.dir),
             "volume_name": str(pair.files["volume"].relative_to(pair.dir)),
             "segmentation_name": str(pair.files["segmentation"].relative_to(pair.dir)),
@@ -147,12 +151,14 @@ async def upload_scenario(
     return public_job(settings, job)
 
 
-def _check_headers(pair: UploadedPair) -> None:
-    """The pipeline's cheap header checks; its message names the client's file."""
-    from anatomap.pipeline.validation import check_image
+def _check_headers(pair: UploadedPair, limits: Plausibility) -> None:
+    """The pipeline's cheap header checks (and the plausibility of the header: slices,
+    data type); its message names the client's file."""
+    from anatomap.pipeline.validation import check_image, check_plausible_header
 
     for name, path in pair.files.items():
         try:
-            check_image(path)
+            img = check_image(path)
+            check_plausible_header(path, img, limits)
         except AnatomapError as exc:
             raise UploadError(str(exc).replace(str(path), pair.filenames[name])) from exc
