@@ -69,15 +69,15 @@ class Plausibility:
     min_organ_extent_mm : float — smallest liver extent along every world axis.
     min_eval_points : int — fewest evaluation points in the sensor's reach.
     min_workspace_spacing_mm : float — finest workspace grid: a workspace of N vertices
-        spaced this finely covers N · spacing² of surface (3600 vertices at 0.75 mm:
-        20 cm²); finer means the surface is too small for the vertex count.
+        spaced this finely covers N · spacing² of surface (3600 vertices at 0.25 mm:
+        2.25 cm²); finer means the surface is too small for the vertex count.
     """
 
     min_slices: int = 8
-    min_organ_cm3: float = 20.0
-    min_organ_extent_mm: float = 25.0
+    min_organ_cm3: float = 2.0
+    min_organ_extent_mm: float = 10.0
     min_eval_points: int = 200
-    min_workspace_spacing_mm: float = 0.75
+    min_workspace_spacing_mm: float = 0.25
 
 
 #: Data types whose values are real numbers (kind: signed, unsigned, float).

@@ -25,7 +25,7 @@ M hinges, k kernel features per point, S kernel offsets tried per point):
 - ``sensing``: sensing steps per iteration, ``replan / planner.step_mm``, each a cone of
   K points queued for the next map update;
 - ``hideable``: the per-iteration erosion of the lattice box by a ball of
-  ``stop.min_tumor_radius_mm`` (``C · B`` cell operations);
+  ``stop.min_tumor_radius_mm`` (``C · B`` cell operations, and scipy's ``B²`` offsets);
 - ``search``: path searches per iteration (``methods.*.candidates``, ``first_k ·
   second_k``) over the workspace graph.
 
@@ -297,11 +297,13 @@ def estimate_work(config: EpisodeConfig, size: ScenarioSize, method: str = "ours
     # Hideable tissue: erosion and dilation of the lattice box by a ball, every iteration.
     r_cells = config.stop.min_tumor_radius_mm / lat
     ball = _mul(4.0 / 3.0 * math.pi, r_cells + 1.0, r_cells + 1.0, r_cells + 1.0)
+    # scipy's binary erosion keeps offsets per structure element and border case: about
+    # 17 · B² bytes (measured: a 4169-cell ball 0.29 GB, a 14147-cell ball 3.2 GB).
     terms.append(
         Term(
             "hideable",
-            _mul(q, 4.0) + ball,
-            _mul(iterations, 2.0, q, ball),
+            _mul(q, 4.0) + _mul(17.0, ball, ball),
+            _mul(iterations, 2.0, _mul(q, ball) + _mul(ball, ball)),
             ("stop.min_tumor_radius_mm", "map.lattice_mm", "stop.max_iterations"),
             f"erosion by a {ball:.3g}-cell ball over {q:.3g} lattice cells every iteration",
         )

@@ -98,9 +98,11 @@ class SensorConfig(_Section):
     probe, axis along the inward normal. Defaults resemble a laparoscopic ultrasound
     probe's field of view (a 58 mm footprint at full depth)."""
 
-    depth_mm: float = _mm(50.0, 0.0, 200.0, "Axial reach of the sensor from the apex (mm).")
+    depth_mm: float = Field(
+        50.0, ge=1.0, le=200.0, description="Axial reach of the sensor from the apex (mm)."
+    )
     half_angle_deg: float = Field(
-        30.0, gt=0.0, lt=90.0, description="Half of the opening angle (degrees)."
+        30.0, ge=1.0, lt=90.0, description="Half of the opening angle (degrees)."
     )
 
     @property

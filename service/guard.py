@@ -37,6 +37,7 @@ Scope = dict[str, Any]
 Message = dict[str, Any]
 
 _PUBLIC = frozenset({"/health"})
+_METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
 #: Routes that read their own (streamed) body.
 _STREAMED = frozenset({("POST", "/scenarios")})
 
@@ -111,16 +112,21 @@ class RequestGuard:
         return ok and bool(given)
 
     def _allowed(self, scope: Scope) -> set[str] | None:
-        """Methods the routes accept at this path (None: no route has it)."""
+        """Methods the routes accept at this path (None: no route has it): each method
+        is tried against the routes (a full match accepts it, a partial one only has
+        the path)."""
         methods: set[str] = set()
         found = False
-        probe = {**scope, "method": "GET"}
-        for route in self.routes():
-            match, _ = route.matches(probe)
-            if match == Match.NONE:
-                continue
-            found = True
-            methods |= set(getattr(route, "methods", None) or ())
+        routes = self.routes()
+        for method in _METHODS:
+            probe = {**scope, "method": method}
+            for route in routes:
+                match, _ = route.matches(probe)
+                if match == Match.FULL:
+                    methods.add(method)
+                    found = True
+                    break
+                found = found or match != Match.NONE
         if not found:
             return None
         if "GET" in methods:

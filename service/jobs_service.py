@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from anatomap.planner.budget import ScenarioSize, check_work
+from anatomap.planner.budget import ScenarioSize, WorkLimitExceeded, check_work
 from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
 from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import read_manifest, scenario_dir
@@ -48,14 +48,17 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
         raise ConfigError(f"method must be one of {list(methods)}, got {body.method[:60]!r}")
     config = body.config()  # validated by the schema already (422 naming the field)
     if config.stop.max_iterations > settings.max_iterations:
-        raise ConfigError(
-            f"stop.max_iterations must be at most {settings.max_iterations} on this server, "
-            f"got {config.stop.max_iterations}"
+        raise WorkLimitExceeded(
+            f"stop.max_iterations must be at most {settings.max_iterations} on this server "
+            f"(ANATOMAP_MAX_ITERATIONS), got {config.stop.max_iterations}",
+            "stop.max_iterations",
         )
     hinges = math.prod(config.map.hinges)
     if hinges > settings.max_hinges:
-        raise ConfigError(
-            f"map.hinges has {hinges} hinges; this server allows at most {settings.max_hinges}"
+        raise WorkLimitExceeded(
+            f"map.hinges has {hinges} hinges; this server allows at most {settings.max_hinges} "
+            "(ANATOMAP_MAX_HINGES)",
+            "map.hinges",
         )
     try:
         size = ScenarioSize.from_manifest(manifest)

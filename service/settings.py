@@ -122,10 +122,10 @@ class Settings(BaseSettings):
         default=8, gt=0, description="Fewest image slices along any axis an upload may have."
     )
     ingest_min_organ_cm3: float = Field(
-        default=20.0, gt=0, description="Smallest liver (labels 1 + 2) an upload may hold (cm³)."
+        default=2.0, gt=0, description="Smallest liver (labels 1 + 2) an upload may hold (cm³)."
     )
     ingest_min_organ_extent_mm: float = Field(
-        default=25.0,
+        default=10.0,
         gt=0,
         description="Smallest liver extent along every axis of an upload (mm).",
     )

@@ -175,7 +175,50 @@ def nan_intensities(p: Phantom, d: Path) -> tuple[Path, Path, Path]:
     return v, s, v
 
 
+def too_thin(p: Phantom, d: Path) -> tuple[Path, Path, Path]:
+    k = p.labels.shape[2] // 2
+    v = _save(np.ascontiguousarray(p.hu[:, :, k : k + 3]), p.affine, d / "volume-1.nii")
+    s = _save(np.ascontiguousarray(p.labels[:, :, k : k + 3]), p.affine, d / "segmentation-1.nii")
+    return v, s, v
+
+
+def few_voxel_liver(p: Phantom, d: Path) -> tuple[Path, Path, Path]:
+    labels = np.zeros_like(p.labels)
+    c = np.argwhere(p.labels == 1)[0]
+    labels[c[0], c[1], c[2]] = labels[c[0] + 1, c[1], c[2]] = 1
+    v = _save(p.hu, p.affine, d / "volume-1.nii")
+    s = _save(labels, p.affine, d / "segmentation-1.nii")
+    return v, s, s
+
+
+def flat_liver(p: Phantom, d: Path) -> tuple[Path, Path, Path]:
+    labels = np.zeros_like(p.labels)
+    z = p.labels.shape[2] // 2
+    labels[:, :, z] = p.labels[:, :, z].clip(0, 1)  # one slice of liver: a sheet
+    v = _save(p.hu, p.affine, d / "volume-1.nii")
+    s = _save(labels, p.affine, d / "segmentation-1.nii")
+    return v, s, s
+
+
+def complex_intensities(p: Phantom, d: Path) -> tuple[Path, Path, Path]:
+    v = _save(p.hu.astype(np.complex64), p.affine, d / "volume-1.nii")
+    s = _save(p.labels, p.affine, d / "segmentation-1.nii")
+    return v, s, v
+
+
+def rgb_intensities(p: Phantom, d: Path) -> tuple[Path, Path, Path]:
+    rgb = np.zeros(p.hu.shape, dtype=[("R", "u1"), ("G", "u1"), ("B", "u1")])
+    v = _save(rgb, p.affine, d / "volume-1.nii")
+    s = _save(p.labels, p.affine, d / "segmentation-1.nii")
+    return v, s, v
+
+
 BAD_INPUTS: list[tuple[Maker, str]] = [
+    (too_thin, "too thin to hold an organ"),
+    (few_voxel_liver, "cm³"),
+    (flat_liver, "the liver spans|cm³"),
+    (complex_intensities, "not a real-valued"),
+    (rgb_intensities, "not a real-valued"),
     (not_nifti, "not a readable NIfTI"),
     (missing, "no such file"),
     (truncated, "truncated"),
@@ -256,3 +299,16 @@ def test_params_reject_unknown_keys() -> None:
         IngestParams.from_dict({"bogus": 1})
     with pytest.raises(ConfigError, match="eval_spacing_mm"):
         IngestParams(eval_spacing_mm=0)
+
+
+def test_plausibility_limits_are_configurable(phantom: Phantom, tmp_path: Path) -> None:
+    from anatomap.pipeline.validation import Plausibility
+
+    vol, seg = _good(phantom, tmp_path)
+    load_pair(vol, seg)  # the phantom passes the defaults
+    with pytest.raises(InputError, match="at least 1e"):
+        load_pair(vol, seg, plausibility=Plausibility(min_organ_cm3=1e9))
+    with pytest.raises(InputError, match="every axis needs at least 5000 mm"):
+        load_pair(vol, seg, plausibility=Plausibility(min_organ_extent_mm=5000))
+    with pytest.raises(InputError, match="evaluation points"):
+        ingest_pair(vol, seg, tmp_path / "store", plausibility=Plausibility(min_eval_points=10**9))
