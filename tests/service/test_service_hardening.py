@@ -4,7 +4,6 @@ each against a real ``anatomap serve`` process on 127.0.0.1 (see ``make_server``
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import struct
@@ -309,7 +308,7 @@ def test_unexpected_failure_returns_an_error_id_not_a_traceback(make_server) -> 
         final = wait_state(c, job["id"], {"failed", "succeeded"}, 60)
     assert final["state"] == "failed"
     error = final["error"]
-    assert "Traceback" not in error and "File \"" not in error, error
+    assert "Traceback" not in error and 'File "' not in error, error
     assert str(server.data_dir) not in error and "/work" not in error and ".py" not in error
     if error.startswith("internal error"):
         error_id = error.split()[2]
@@ -325,7 +324,7 @@ def _upload_reset(port: int) -> None:
         head = (
             f"POST /scenarios HTTP/1.1\r\nHost: x\r\nContent-Length: {10 << 20}\r\n"
             f"Content-Type: multipart/form-data; boundary={boundary}\r\n\r\n"
-            f"--{boundary}\r\nContent-Disposition: form-data; name=\"volume\"; "
+            f'--{boundary}\r\nContent-Disposition: form-data; name="volume"; '
             f'filename="volume-1.nii"\r\n\r\n'
         )
         sock.sendall(head.encode() + b"\0" * (1 << 20))
@@ -408,8 +407,13 @@ def test_head_and_options_need_a_token_and_work_with_one(make_server) -> None:
     with httpx.Client(base_url=server.url, headers=AUTH, timeout=30) as c:
         job = submit(c, SCENARIO, stop={"max_iterations": 1}).json()
         wait_state(c, job["id"], {"succeeded"}, 120)
-        for path in ["/jobs", f"/jobs/{job['id']}", f"/jobs/{job['id']}/events",
-                     f"/jobs/{job['id']}/result", f"/scenarios/{SCENARIO}/surface.ply"]:
+        for path in [
+            "/jobs",
+            f"/jobs/{job['id']}",
+            f"/jobs/{job['id']}/events",
+            f"/jobs/{job['id']}/result",
+            f"/scenarios/{SCENARIO}/surface.ply",
+        ]:
             get, head = c.get(path), c.head(path)
             assert head.status_code == get.status_code == 200, (path, head.status_code)
             assert head.content == b""

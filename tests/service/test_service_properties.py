@@ -29,11 +29,25 @@ _SCALARS = st.one_of(
 )
 _FIELDS = {
     "sensor": ["depth_mm", "half_angle_deg"],
-    "map": ["hinges", "length_scale_factor", "truncate", "lattice_mm", "em_iterations",
-            "prior_variance", "update", "cg_rtol"],
+    "map": [
+        "hinges",
+        "length_scale_factor",
+        "truncate",
+        "lattice_mm",
+        "em_iterations",
+        "prior_variance",
+        "update",
+        "cg_rtol",
+    ],
     "planner": ["lam", "xi", "replan_mm", "step_mm", "ei_floor"],
-    "stop": ["rule", "detection_target", "max_length_mm", "max_iterations",
-             "min_tumor_radius_mm", "map_hideable"],
+    "stop": [
+        "rule",
+        "detection_target",
+        "max_length_mm",
+        "max_iterations",
+        "min_tumor_radius_mm",
+        "map_hideable",
+    ],
 }
 _VALUES = st.recursive(_SCALARS, lambda inner: st.lists(inner, max_size=4), max_leaves=6)
 
