@@ -9,7 +9,8 @@ Reported: submit latency p50/p99 (accepted submissions, ms, as the client sees i
 the server's ``Server-Timing`` says it spent), SSE lag p50/p99/max (ms,
 receive time minus the event's write time ``t``, only for events written after the
 client connected, so replays do not count), completion counts per final state, 429
-count, other errors, wall time. The last line of output is the JSON summary.
+count, other errors, wall time, and the load averages at the start and end (the machine
+may be shared: read latencies beside them). The last line of output is the JSON summary.
 
     python benchmarks/load_benchmark.py [--clients 20] [--jobs 200] [--workers 2]
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -129,6 +131,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--max-queue", type=int, default=64)
     args = parser.parse_args()
+    load_start = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="anatomap-load-") as tmp:
         data = Path(tmp) / "data"
         (scenario,) = seed_store(data)
@@ -143,6 +146,7 @@ def main() -> int:
                 )
         finally:
             server.stop()
+    load_before = os.getloadavg()
     summary: dict[str, Any] = {
         "clients": args.clients,
         "jobs": args.jobs,
@@ -164,6 +168,9 @@ def main() -> int:
         "error_samples": stats.errors[:5],
         "wall_s": round(wall, 2),
         "jobs_per_s": round(len(stats.submit_ms) / wall, 2),
+        # 1/5/15-minute load averages at the start and at the end of the run.
+        "load_average_start": [round(x, 2) for x in load_start],
+        "load_average_end": [round(x, 2) for x in load_before],
     }
     if stats.submit_ms:
         summary["submit_ms_mean"] = round(statistics.fmean(stats.submit_ms), 2)

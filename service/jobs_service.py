@@ -119,7 +119,8 @@ def get_job(store: JobStore, job_id: str) -> Job:
 
 
 def cancel(settings: Settings, store: JobStore, job: Job) -> Job:
-    """Cancel a queued job at once, or ask a running one to stop at its next iteration."""
+    """Cancel a queued job at once, or ask a running one to stop at its next iteration
+    (the pool stops its worker if it has not within the cancel grace)."""
     files = JobFiles.of(settings.jobs_dir, job.id)
     if job.state == "queued" and store.cancel_queued(job.id):
         append_event(

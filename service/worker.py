@@ -4,17 +4,19 @@
 for the server to record. Progress goes to the job's event log (fsync'd per line) and
 its MCAP log, both on disk, so the server learns of it durably and a restarted server
 replays it. The worker stops at the next iteration when the job's ``cancel`` flag appears
-(→ ``cancelled``) or when its attempt is superseded after a restart (→ ``abandoned``).
+(→ ``cancelled``; :class:`~anatomap.service.pool.LocalPool` kills a worker that does not
+within the grace) or when its attempt is superseded after a restart (→ ``abandoned``).
+Unexpected exceptions are logged with their traceback in ``errors.log`` and reported to
+the client as ``internal error <id>`` only; a ``MemoryError`` (the worker's
+``RLIMIT_AS``) fails the job with the reason.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import dataclasses
 import os
 import shutil
-import signal
 import sys
 import time
 import traceback
@@ -26,26 +28,9 @@ from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
 from anatomap.service.eventlog import append_event
 from anatomap.service.jobfiles import JobFiles, write_json_atomic
 
-__all__ = ["init_worker", "log_internal_error", "run_job", "warm"]
+__all__ = ["log_internal_error", "run_job", "warm"]
 
 Outcome = dict[str, Any]
-
-
-def init_worker() -> None:
-    """Pool initializer (runs before numpy is imported): on Linux, die with the server
-    (``PR_SET_PDEATHSIG``), so a ``kill -9`` of the server leaves no orphan writing to a
-    job it no longer owns; limit math-library threads."""
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # One BLAS/OpenMP thread per worker unless told otherwise: the pool already runs one
-    # job per core, and oversubscribed math libraries slow every job down.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
 
 
 def warm() -> int:

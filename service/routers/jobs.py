@@ -90,7 +90,8 @@ def cancel_job(
     job: JobDep, settings: SettingsDep, store: JobStoreDep, response: Response
 ) -> JobPublic:
     """Cancel: a queued job ends at once (200); a running one stops at its next
-    iteration (202, then a ``cancelled`` state event)."""
+    iteration, or its worker is stopped after ``ANATOMAP_CANCEL_GRACE_S`` (202, then a
+    ``cancelled`` state event)."""
     job = cancel(settings, store, job)
     if job.state == "running":
         response.status_code = 202

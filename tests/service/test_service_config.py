@@ -86,7 +86,7 @@ def test_openapi_documents_every_config_field(server) -> None:
         assert (item["type"], item["minimum"], item["maximum"]) == ("integer", 2, 64)
     lam = _field(doc, "planner.lam")
     assert (lam["type"], lam["minimum"], lam["default"]) == ("number", 0.0, 7000.0)
-    assert _field(doc, "sensor.depth_mm")["exclusiveMinimum"] == 0.0
+    assert _field(doc, "sensor.depth_mm")["minimum"] == 1.0
     assert _field(doc, "map.repeat_observations")["type"] == "boolean"
     assert set(_field(doc, "stop.rule")["enum"]) == {"oracle", "map"}
     replan = _field(doc, "methods.gain_rate.replan_mm")
