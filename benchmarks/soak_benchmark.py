@@ -49,7 +49,7 @@ from anatomap.service.testing import TINY_CONFIG, Server, seed_store
 TOKEN = "soak-secret"
 SCENARIO = "tiny-0-0"
 QUICK = {**TINY_CONFIG, "stop": {"max_iterations": 4}}
-SLOW = {"map": {"hinges": [9, 9, 6], "lattice_mm": 1.5}, "stop": {"min_tumor_radius_mm": 40.0}}
+SLOW = {"map": {"hinges": [9, 9, 6], "lattice_mm": 1.5}, "stop": {"min_tumor_radius_mm": 15.0}}
 HOSTILE = [
     b'{"scenario_id": "tiny-0-0", "seed": NaN}',
     b'{"scenario_id": "tiny-0-0", "seed": "1"}',
