@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import re
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Header, Path, Query, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 
 from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
@@ -89,17 +90,22 @@ def cancel_job(
     job: JobDep, settings: SettingsDep, store: JobStoreDep, response: Response
 ) -> JobPublic:
     """Cancel: a queued job ends at once (200); a running one stops at its next
-    iteration (202, then a ``cancelled`` state event)."""
+    iteration, or its worker is stopped after ``ANATOMAP_CANCEL_GRACE_S`` (202, then a
+    ``cancelled`` state event)."""
     job = cancel(settings, store, job)
     if job.state == "running":
         response.status_code = 202
     return public_job(settings, job)
 
 
+_EVENT_ID = re.compile(r"[0-9]{1,18}")
+
+
 def _after(last_event_id: str | None) -> int:
-    if last_event_id is not None and last_event_id.strip().isdigit():
-        return int(last_event_id.strip())
-    return -1
+    """The event id to resume after; anything but ASCII digits (Unicode digits, signs,
+    huge numbers, garbage) means "from the start", as the SSE spec treats bad ids."""
+    text = (last_event_id or "").strip()
+    return int(text) if _EVENT_ID.fullmatch(text) else -1
 
 
 _SSE_DOC = {
@@ -113,6 +119,7 @@ _SSE_DOC = {
 
 @router.get("/{job_id}/events", response_class=StreamingResponse, responses=_SSE_DOC)
 async def job_events(
+    request: Request,
     job: JobDep,
     settings: SettingsDep,
     store: JobStoreDep,
@@ -121,7 +128,14 @@ async def job_events(
     """Server-Sent Events: ``state`` events and one ``iteration`` event per planning
     iteration; ids are event-log line numbers (resume with ``Last-Event-ID``)."""
     files = JobFiles.of(settings.jobs_dir, job.id)
-    body = sse_events(files, store, job.id, _after(last_event_id), settings.poll_interval_s)
+    body = sse_events(
+        files,
+        store,
+        job.id,
+        _after(last_event_id),
+        settings.poll_interval_s,
+        disconnected=request.is_disconnected,
+    )
     return StreamingResponse(
         body,
         media_type="text/event-stream",
