@@ -191,6 +191,12 @@ class PlannerConfig(_Section):
         le=1e12,
         description="λ of the edge cost U = dist + λ · U_EI (paper: 70 in cm units = 7000 in mm).",
     )
+    ei_cost: Literal["integral", "length"] = Field(
+        "integral",
+        description="Form of the EI term: integral (the paper) λ / ∫_E EI, λ in EI·mm², "
+        "which scales with the graph's resolution (k² when an edge is split in k); length "
+        "λ · |E| / mean EI on E, additive along a path, λ in EI (≈ λ_integral / |E|²).",
+    )
     xi: float = Field(0.01, ge=0.0, le=1.0, description="Exploration parameter ξ of EI.")
     replan_mm: float = _mm(
         60.0,

@@ -169,8 +169,22 @@ class GoalPlanner:
 
 
 def _ei_cost(ctx: PlanContext) -> NDArray[np.float64]:
+    """``λ U_EI`` per edge, in the form ``planner.ei_cost`` names (mm):
+
+    - ``integral`` (the paper): ``λ / max(∫_E EI, floor)`` with ``∫_E EI`` in EI·mm, so
+      λ is in EI·mm²; splitting an edge into k pieces multiplies its term by k², so λ
+      depends on the graph's resolution (edges 2.5–3.8 mm at paper scale);
+    - ``length``: ``λ · |E| / max(ḡ_E, floor)`` with ``ḡ_E`` the edge's mean EI, so
+      the term is additive along a path (independent of the resolution) and λ is the
+      EI level at which it equals the distance term. ``λ_length ≈ λ_integral / |E|²``.
+    """
     p = ctx.config.planner
-    return p.lam / np.maximum(edge_ei_integral(ctx.geometry, ctx.g), p.ei_floor)
+    if p.ei_cost == "length":
+        geo = ctx.geometry
+        e = geo.edges
+        mean = 0.5 * (ctx.g[e[:, 0]] + ctx.g[e[:, 1]])
+        return np.asarray(p.lam * geo.edge_lengths_mm / np.maximum(mean, p.ei_floor))
+    return np.asarray(p.lam / np.maximum(edge_ei_integral(ctx.geometry, ctx.g), p.ei_floor))
 
 
 def _euclidean_heuristic(world: SensingGeometry, goal: int) -> NDArray[np.float64]:
