@@ -330,6 +330,14 @@ class GainLookaheadConfig(GainRateConfig):
     replan_mm: float = _mm(10.0, 0.0, 100_000.0, "Replanning distance (mm).")
     first_k: int = Field(8, ge=1, le=100, description="First goals scored by their best pair.")
     second_k: int = Field(8, ge=1, le=100, description="Second goals tried per first goal.")
+    hideable: bool = Field(
+        False,
+        description="Value only tissue that could hide a tumor or shows evidence "
+        "(gain-hideable's weights) in the lookahead.",
+    )
+    evidence: float = Field(
+        2.0, gt=0.0, le=1000.0, description="As methods.gain_hideable.evidence (with hideable)."
+    )
 
 
 class GainHideableConfig(GainRateConfig):

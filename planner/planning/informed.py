@@ -154,6 +154,12 @@ class GainLookahead(GainRate):
     def _settings(self, config: EpisodeConfig) -> GainLookaheadConfig:
         return config.methods.gain_lookahead
 
+    def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
+        w = super().weights(ctx)
+        if self.settings.hideable:
+            return hideable_weights(ctx, w, self.settings.evidence, self.settings.base_rate)
+        return w
+
     def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
         world = ctx.geometry
         weights = self.weights(ctx)
@@ -208,15 +214,24 @@ class GainHideable(GainRate):
 
     def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
         w = super().weights(ctx)  # μ' · v_q where unobserved, 0 where observed
-        hide = ctx.hideable
-        if hide is None:
-            radius = ctx.config.stop.min_tumor_radius_mm
-            hide = hideable_points(ctx.geometry, ctx.observed, radius)
-        evidence = self.settings.evidence * self.settings.base_rate * ctx.config.map.lattice_mm**3
-        keep = (hide | (w > evidence)) & (w > 0)
-        if not keep.any():
-            # Nothing left that could hide a tumor of the minimum radius and no evidence:
-            # a smaller tumor may still sit in a thin gap, so value every unobserved
-            # point as gain-rate does rather than stopping short ("stuck").
-            return w
-        return np.where(keep, w, 0.0)
+        return hideable_weights(ctx, w, self.settings.evidence, self.settings.base_rate)
+
+
+def hideable_weights(
+    ctx: PlanContext, w: NDArray[np.float64], evidence: float, base_rate: float
+) -> NDArray[np.float64]:
+    """:class:`GainHideable`'s weights from :class:`GainRate`'s ``w``: kept where the
+    point could hide a whole untouched tumor or the map sees evidence (``μ' > evidence ·
+    ρ``), 0 elsewhere; all of ``w`` when nothing is kept."""
+    hide = ctx.hideable
+    if hide is None:
+        radius = ctx.config.stop.min_tumor_radius_mm
+        hide = hideable_points(ctx.geometry, ctx.observed, radius)
+    threshold = evidence * base_rate * ctx.config.map.lattice_mm**3
+    keep = (hide | (w > threshold)) & (w > 0)
+    if not keep.any():
+        # Nothing left that could hide a tumor of the minimum radius and no evidence:
+        # a smaller tumor may still sit in a thin gap, so value every unobserved
+        # point as gain-rate does rather than stopping short ("stuck").
+        return w
+    return np.where(keep, w, 0.0)
