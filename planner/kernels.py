@@ -22,6 +22,7 @@ __all__ = [
     "csr_row_max",
     "csr_rows_dot",
     "csr_rows_union",
+    "rbf_support",
 ]
 
 
@@ -346,4 +347,86 @@ def astar_csr(
         np.ascontiguousarray(heuristic, dtype=np.float64),
         int(source),
         int(target),
+    )
+
+
+@njit(cache=True, nogil=True)
+def _rbf_support(
+    points: NDArray[np.float64],
+    base: NDArray[np.int64],
+    offsets: NDArray[np.int64],
+    box_min: NDArray[np.float64],
+    spacing: NDArray[np.float64],
+    shape: NDArray[np.int64],
+    cut2: float,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:  # pragma: no cover
+    n = points.shape[0]
+    n_off = offsets.shape[0]
+    cap = 64 * n + 16
+    rows = np.empty(cap, dtype=np.int64)
+    cols = np.empty(cap, dtype=np.int64)
+    d2s = np.empty(cap, dtype=np.float64)
+    k = 0
+    s1 = shape[1] * shape[2]
+    s2 = shape[2]
+    for p in range(n):
+        for o in range(n_off):
+            i = base[p, 0] + offsets[o, 0]
+            j = base[p, 1] + offsets[o, 1]
+            m = base[p, 2] + offsets[o, 2]
+            if i < 0 or j < 0 or m < 0 or i >= shape[0] or j >= shape[1] or m >= shape[2]:
+                continue
+            e0 = (box_min[0] + i * spacing[0]) - points[p, 0]
+            e1 = (box_min[1] + j * spacing[1]) - points[p, 1]
+            e2 = (box_min[2] + m * spacing[2]) - points[p, 2]
+            d2 = e0 * e0 + e1 * e1 + e2 * e2
+            if d2 > cut2:
+                continue
+            if k == cap:
+                cap *= 2
+                rows = _grow_i(rows, cap)
+                cols = _grow_i(cols, cap)
+                d2s = _grow_f(d2s, cap)
+            rows[k] = p
+            cols[k] = i * s1 + j * s2 + m
+            d2s[k] = d2
+            k += 1
+    return rows[:k].copy(), cols[:k].copy(), d2s[:k].copy()
+
+
+@njit(cache=True, nogil=True)
+def _grow_i(a: NDArray[np.int64], cap: int) -> NDArray[np.int64]:  # pragma: no cover
+    out = np.empty(cap, dtype=np.int64)
+    out[: a.shape[0]] = a
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _grow_f(a: NDArray[np.float64], cap: int) -> NDArray[np.float64]:  # pragma: no cover
+    out = np.empty(cap, dtype=np.float64)
+    out[: a.shape[0]] = a
+    return out
+
+
+def rbf_support(
+    points_mm: NDArray[np.floating],
+    base: NDArray[np.integer],
+    offsets: NDArray[np.integer],
+    box_min_mm: NDArray[np.floating],
+    spacing_mm: NDArray[np.floating],
+    shape: tuple[int, ...],
+    cut_mm: float,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """The hinges within ``cut_mm`` of each point: ``(row, hinge id, squared distance)``
+    by point, then by ``offsets`` order (hinge-grid offsets about each point's nearest
+    hinge ``base``), with the squared distance summed over the axes in order — the
+    support of the Hilbert map's truncated RBF features."""
+    return _rbf_support(
+        np.ascontiguousarray(points_mm, dtype=np.float64),
+        np.ascontiguousarray(base, dtype=np.int64),
+        np.ascontiguousarray(offsets, dtype=np.int64),
+        np.ascontiguousarray(box_min_mm, dtype=np.float64),
+        np.ascontiguousarray(spacing_mm, dtype=np.float64),
+        np.asarray(shape, dtype=np.int64),
+        float(cut_mm) * float(cut_mm),
     )

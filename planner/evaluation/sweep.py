@@ -256,7 +256,12 @@ def run_evaluation(
     config = config or EpisodeConfig()
     cfg_dict = config.to_dict()
     n_workers = getattr(executor, "_max_workers", None) or 2
-    chunk = max(1, math.ceil(starts / max(1, n_workers)))
+    # A chunk builds its scenario's sensing world once: whole scenarios per chunk when
+    # there are enough of them to keep every worker busy, else split the starts.
+    if len(sources) >= 2 * n_workers:
+        chunk = starts
+    else:
+        chunk = max(1, math.ceil(starts / max(1, n_workers)))
     chunks = [
         (src, list(range(s, min(starts, s + chunk))))
         for src in sources

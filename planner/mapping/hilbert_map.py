@@ -52,7 +52,7 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import cg
 
 from anatomap.planner.config import MapConfig
-from anatomap.planner.kernels import csr_rows_dot
+from anatomap.planner.kernels import csr_rows_dot, rbf_support
 
 __all__ = ["HilbertMap", "hinge_lattice"]
 
@@ -164,7 +164,28 @@ class HilbertMap:
 
     # ------------------------------------------------------------------ features
     def features(self, points_mm: NDArray[np.floating]) -> sparse.csr_matrix:
-        """Sparse RBF features, (P, M) csr float64 (kernel cut beyond truncate · ℓ)."""
+        """Sparse RBF features, (P, M) csr float64 (kernel cut beyond truncate · ℓ).
+
+        The support (hinges within the cut of each point) comes from a compiled loop
+        (:func:`~anatomap.planner.kernels.rbf_support`); the kernel values from numpy.
+        """
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        ell = self.length_scale_mm
+        cut = self.config.truncate * ell
+        half = np.ceil(cut / self.spacing_mm).astype(int)
+        offsets = np.stack(
+            np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1
+        ).reshape(-1, 3)
+        base = np.rint((pts - self.box_min_mm) / self.spacing_mm).astype(np.int64)
+        rows, cols, d2 = rbf_support(
+            pts, base, offsets, self.box_min_mm, self.spacing_mm, self.config.hinges, cut
+        )
+        vals = np.exp(-d2 / (2.0 * ell * ell))
+        return sparse.csr_matrix((vals, (rows, cols)), shape=(len(pts), self.n_hinges))
+
+    def features_numpy(self, points_mm: NDArray[np.floating]) -> sparse.csr_matrix:
+        """:meth:`features` in vectorised numpy (the reference the kernel is tested
+        against)."""
         pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
         ell = self.length_scale_mm
         cut = self.config.truncate * ell

@@ -98,3 +98,19 @@ def test_compiled_astar_matches_python() -> None:
         # Integer-valued weights make ties: the tie-breaking must match too.
         wi = np.ones(len(world.edges))
         assert astar(g, s, t, wi, None) == _astar_python(g, s, t, wi, None)
+
+
+def test_compiled_features_match_numpy() -> None:
+    from anatomap.planner.mapping.hilbert_map import HilbertMap
+
+    scn = tiny_scenario()
+    cfg = tiny_config()
+    m = HilbertMap(scn.anatomy.box_min_mm, scn.anatomy.box_max_mm, cfg.map)
+    rng = np.random.default_rng(2)
+    lo, hi = scn.anatomy.box_min_mm, scn.anatomy.box_max_mm
+    pts = lo + rng.random((500, 3)) * (hi - lo)
+    pts[:5] = lo  # corners and faces of the box
+    pts[5:10] = hi
+    a, b = m.features(pts), m.features_numpy(pts)
+    for x, y in ((a.indptr, b.indptr), (a.indices, b.indices), (a.data, b.data)):
+        np.testing.assert_array_equal(x, y)
