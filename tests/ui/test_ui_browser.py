@@ -86,10 +86,16 @@ def test_job_from_form_grows_live_then_finishes_and_replays(server, browser) -> 
     assert {"ours", "oracle", "boustrophedon"} <= set(methods)
     for i, v in enumerate(("9", "9", "6")):
         _set(browser, f"map.hinges.{i}", v)
-    # Replanning every 5 mm makes a run of many short iterations (about 50 ms each).
-    _set(browser, "planner.replan_mm", "5")
-    _set(browser, "stop.max_iterations", "60")
-    _set(browser, "stop.detection_target", "0.999")
+    # Replanning every 3 mm makes many short iterations (a few ms each since issue 10's
+    # speed work); the map stop rule with a residual threshold of 0 never stops early,
+    # so the job runs its 300 iterations: long enough for the page to draw it growing.
+    _set(browser, "planner.replan_mm", "3")
+    _set(browser, "stop.max_iterations", "300")
+    _set(browser, "stop.map_residual", "0")
+    browser.execute_script(
+        "const s = document.getElementById('f-stop.rule'); s.value = 'map';"
+        "s.dispatchEvent(new Event('change', {bubbles: true}));"
+    )
     _set(browser, "seed", "3")
     screenshot(browser, "job-form")
     browser.find_element("id", "job-submit").click()
