@@ -2,8 +2,9 @@
 
 In this order, before any route (or FastAPI's body parsing) runs:
 
-1. **Authentication.** With API tokens configured every request but ``GET``/``HEAD
-   /health`` needs ``Authorization: Bearer <token>``; without one the answer is 401 for
+1. **Authentication.** With API tokens configured every request but ``GET``/``HEAD``
+   of ``/health`` and of the web page's own files (``/ui/``, ``/ui/static/…``,
+   ``/ui/vendor/…``: no data) needs ``Authorization: Bearer <token>``; without one the answer is 401 for
    any method and path (existing or not), so neither the body, nor the routes, nor
    their allowed methods are revealed or read before the token is checked.
 2. **Body size.** A JSON route's body is read here, up to ``max_body_bytes``, and
@@ -36,7 +37,11 @@ log = logging.getLogger("anatomap.service")
 Scope = dict[str, Any]
 Message = dict[str, Any]
 
-_PUBLIC = frozenset({"/health"})
+_PUBLIC = frozenset({"/health", "/ui", "/ui/"})
+#: The web page's own files (HTML, scripts, styles, the bundled plotly.js) are public,
+#: so a browser without a token can load the page that asks for one; every route that
+#: returns data — the REST API and ``/ui/api/...`` — needs the token.
+_PUBLIC_PREFIXES = ("/ui/static/", "/ui/vendor/")
 _METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
 #: Routes that read their own (streamed) body.
 _STREAMED = frozenset({("POST", "/scenarios")})
@@ -141,7 +146,9 @@ class RequestGuard:
         method = str(scope.get("method", "GET")).upper()
         path = str(scope.get("path", ""))
         head = method == "HEAD"
-        public = path in _PUBLIC and method in ("GET", "HEAD")
+        public = method in ("GET", "HEAD") and (
+            path in _PUBLIC or path.startswith(_PUBLIC_PREFIXES)
+        )
         if not public and not self._authorized(scope):
             await self._respond(
                 send,

@@ -29,6 +29,14 @@ UNBOUNDED = {
 }
 #: A job that spends many seconds inside its first iteration (the hideable-tissue
 #: erosion by a 40 mm ball on a 1.5 mm lattice), but allocates little.
+#: A long job of small iterations and little memory: the map stop rule with a residual
+#: threshold of 0 never fires, so it runs its 5000 iterations of 1 mm.
+LONG_JOB = {
+    "map": {"hinges": [9, 9, 6]},
+    "planner": {"replan_mm": 1.0},
+    "stop": {"rule": "map", "map_residual": 0.0, "max_iterations": 5000},
+}
+
 SLOW_FIRST_ITERATION = {
     "map": {"hinges": [9, 9, 6], "lattice_mm": 1.5},
     "stop": {"min_tumor_radius_mm": 40.0, "max_iterations": 3},
@@ -135,7 +143,7 @@ def test_cancel_ends_a_job_stuck_in_its_first_iteration(make_server) -> None:
 def test_wall_clock_and_memory_limits_fail_the_job_with_a_reason(make_server) -> None:
     server = make_server("limits", **UNBOUNDED, ANATOMAP_JOB_TIMEOUT_S="3")
     with server.client() as c:
-        job = submit(c, SCENARIO, **SLOW_FIRST_ITERATION).json()
+        job = submit(c, SCENARIO, **LONG_JOB).json()
         final = wait_state(c, job["id"], {"failed", "succeeded", "cancelled"}, timeout_s=60)
         assert final["state"] == "failed"
         assert "wall-clock limit of 3 s" in final["error"]
