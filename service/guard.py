@@ -4,9 +4,10 @@ In this order, before any route (or FastAPI's body parsing) runs:
 
 1. **Authentication.** With API tokens configured every request but ``GET``/``HEAD``
    of ``/health`` and of the web page's own files (``/ui/``, ``/ui/static/…``,
-   ``/ui/vendor/…``: no data) needs ``Authorization: Bearer <token>``; without one the answer is 401 for
-   any method and path (existing or not), so neither the body, nor the routes, nor
-   their allowed methods are revealed or read before the token is checked.
+   ``/ui/vendor/…``: no data) needs ``Authorization: Bearer <token>``; without one
+   the answer is 401 for any method and path (existing or not), so neither the body,
+   nor the routes, nor their allowed methods are revealed or read before the token
+   is checked.
 2. **Body size.** A JSON route's body is read here, up to ``max_body_bytes``, and
    replayed to the app: a larger one (by ``Content-Length`` at once, or as it arrives) is
    refused with 413 without being buffered. The upload route streams its multipart body
