@@ -27,25 +27,6 @@ __all__ = [
 
 
 @njit(cache=True, nogil=True)
-def _csr_row_max(
-    indptr: NDArray[np.int32], indices: NDArray[np.int32], values: NDArray[np.float64]
-) -> NDArray[np.float64]:  # pragma: no cover - compiled
-    n = indptr.shape[0] - 1
-    out = np.zeros(n)
-    for r in range(n):
-        a, b = indptr[r], indptr[r + 1]
-        if a == b:
-            continue
-        best = values[indices[a]]
-        for k in range(a + 1, b):
-            v = values[indices[k]]
-            if v > best:
-                best = v
-        out[r] = best
-    return out
-
-
-@njit(cache=True, nogil=True)
 def _csr_rows_max(
     indptr: NDArray[np.int32],
     indices: NDArray[np.int32],
@@ -80,11 +61,10 @@ def csr_row_max(
     materialise ``values[indices]``, one element per stored entry). NaN-free input
     assumed (the max is then exact and order-independent).
     """
-    vals = np.ascontiguousarray(values, dtype=np.float64)
-    if rows is None:
-        return _csr_row_max(np.asarray(indptr), np.asarray(indices), vals)
+    ptr = np.asarray(indptr)
+    which = np.arange(len(ptr) - 1) if rows is None else np.asarray(rows, dtype=np.int64)
     return _csr_rows_max(
-        np.asarray(indptr), np.asarray(indices), vals, np.asarray(rows, dtype=np.int64)
+        ptr, np.asarray(indices), np.ascontiguousarray(values, dtype=np.float64), which
     )
 
 

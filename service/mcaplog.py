@@ -48,7 +48,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from numpy.typing import NDArray
 
-from anatomap.planner.scenario import Scenario
+from anatomap.planner.scenario import Scenario, grid_faces
 
 __all__ = ["FRAME", "MCAP", "TOPICS", "McapLog", "quaternion_x_to", "size_path"]
 
@@ -103,17 +103,6 @@ def _points(positions_mm: NDArray[np.float64]) -> list[Point3]:
     return [Point3(x=p[0], y=p[1], z=p[2]) for p in np.asarray(positions_mm) * MM]
 
 
-def _grid_faces(grid_ij: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Two triangles per complete grid cell of the workspace (a mesh when none is stored)."""
-    index = {(int(r), int(c)): k for k, (r, c) in enumerate(grid_ij)}
-    faces = []
-    for (r, c), a in index.items():
-        b, d, e = index.get((r, c + 1)), index.get((r + 1, c)), index.get((r + 1, c + 1))
-        if b is not None and d is not None and e is not None:
-            faces += [(a, b, e), (a, e, d)]
-    return np.array(faces, dtype=np.int64).reshape(-1, 3)
-
-
 class McapLog:
     """Writer of one job's log at ``path``; call :meth:`start`, then :meth:`iteration`
     once per planning iteration, then :meth:`close`."""
@@ -163,7 +152,7 @@ class McapLog:
             vertices, faces = scenario.surface.vertices_mm, scenario.surface.faces
         else:
             vertices = scenario.workspace.positions_mm
-            faces = _grid_faces(scenario.workspace.grid_ij)
+            faces = grid_faces(scenario.workspace.grid_ij)
         liver = self._entity("liver", t_ns)
         liver.triangles.append(
             TriangleListPrimitive(

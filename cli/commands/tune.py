@@ -1,4 +1,5 @@
-"""``anatomap tune``: the paper's grid search over λ and the replanning threshold."""
+"""``anatomap tune``: the paper's grid search over λ and the replanning threshold, with
+paired statistics over the same trials in every cell."""
 
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ from anatomap.cli.commands._common import add_config_args, config_from_args
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "tune",
-        help="grid search over λ and the replanning threshold on one scenario",
-        description="Run a method for every (λ, replanning threshold) pair on one scenario "
-        "and print the table, best first (the paper tuned both this way). λ is planner.lam; "
+        help="grid search over λ and the replanning threshold (paired over the same trials)",
+        description="Run a method for every (λ, replanning threshold) pair on the same "
+        "trials (one scenario, or --layouts N synthetic ones) and print the table, best "
+        "first, with paired ratios and 95 % CIs over the trials reached (the paper tuned "
+        "both this way). λ is planner.lam; "
         "the threshold goes to the field the method reads: planner.replan_mm (ours, "
         "straight-line, astar-distance, dijkstra-ei, oracle) or methods.<method>.replan_mm "
         "(boustrophedon, gain-rate, gain-lookahead, gain-hideable). ours-noreplan never "

@@ -1,4 +1,4 @@
-"""The paper's grid search over λ and the replanning threshold on one scenario.
+"""The paper's grid search over λ and the replanning threshold, on one scenario or several.
 
 λ is ``planner.lam``. The replanning threshold goes to the field the tuned method
 really reads (:func:`replan_field`): ``planner.replan_mm`` for the paper's method, its

@@ -195,51 +195,6 @@ class LatticeIndex:
             tan2=cone.tan_half_angle**2,
         )
 
-    def cone_points_numpy(
-        self,
-        cone: Cone,
-        apexes_mm: NDArray[np.floating],
-        axes: NDArray[np.floating],
-        *,
-        batch: int = 32,
-    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """:meth:`cone_points` in vectorised numpy (the reference the kernel is tested
-        against).
-
-        Returns
-        -------
-        pose : (K,) int64 — pose index of each hit, non-decreasing.
-        ids : (K,) int64 — lattice point id of each hit.
-        """
-        apexes = np.atleast_2d(np.asarray(apexes_mm, dtype=np.float64))
-        axes = np.atleast_2d(np.asarray(axes, dtype=np.float64))
-        c, radius = cone.enclosing_ball()
-        offsets = self._ball_offsets(radius)
-        shape = np.array(self.ids.shape)
-        flat = self.ids.ravel()
-        strides = np.array([shape[1] * shape[2], shape[2], 1])
-        tan2 = cone.tan_half_angle**2
-        poses: list[NDArray[np.int64]] = []
-        hits: list[NDArray[np.int64]] = []
-        for s in range(0, len(apexes), batch):
-            a = apexes[s : s + batch]
-            x = axes[s : s + batch]
-            centre = np.rint((a + c * x - self.origin_mm) / self.spacing_mm).astype(np.int64)
-            cells = centre[:, None, :] + offsets[None, :, :]  # (b, S, 3)
-            valid = np.all((cells >= 0) & (cells < shape), axis=2)
-            v = self.origin_mm + cells * self.spacing_mm - a[:, None, :]
-            t = np.einsum("bsi,bi->bs", v, x)
-            r2 = np.einsum("bsi,bsi->bs", v, v) - t * t
-            inside = valid & (t >= 0.0) & (t <= cone.depth_mm) & (r2 <= t * t * tan2 + 1e-9)
-            b_idx, s_idx = np.nonzero(inside)
-            ids = flat[cells[b_idx, s_idx] @ strides]
-            ok = ids >= 0
-            poses.append(b_idx[ok] + s)
-            hits.append(ids[ok])
-        if not poses:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.concatenate(poses), np.concatenate(hits)
-
     def incidence(
         self, cone: Cone, apexes_mm: NDArray[np.floating], axes: NDArray[np.floating], n_points: int
     ) -> sparse.csr_matrix:

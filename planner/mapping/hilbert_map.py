@@ -183,39 +183,6 @@ class HilbertMap:
         vals = np.exp(-d2 / (2.0 * ell * ell))
         return sparse.csr_matrix((vals, (rows, cols)), shape=(len(pts), self.n_hinges))
 
-    def features_numpy(self, points_mm: NDArray[np.floating]) -> sparse.csr_matrix:
-        """:meth:`features` in vectorised numpy (the reference the kernel is tested
-        against)."""
-        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-        ell = self.length_scale_mm
-        cut = self.config.truncate * ell
-        shape = np.array(self.config.hinges)
-        half = np.ceil(cut / self.spacing_mm).astype(int)
-        offsets = np.stack(
-            np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1
-        ).reshape(-1, 3)
-        base = np.rint((pts - self.box_min_mm) / self.spacing_mm).astype(np.int64)
-        strides = np.array([shape[1] * shape[2], shape[2], 1])
-        rows_out: list[NDArray[np.int64]] = []
-        cols_out: list[NDArray[np.int64]] = []
-        vals_out: list[NDArray[np.float64]] = []
-        chunk = max(1, 400_000 // len(offsets))
-        for s in range(0, len(pts), chunk):
-            b = base[s : s + chunk]
-            idx = b[:, None, :] + offsets[None, :, :]  # (c, S, 3)
-            valid = np.all((idx >= 0) & (idx < shape), axis=2)
-            hin = self.box_min_mm + idx * self.spacing_mm
-            d2 = np.sum((hin - pts[s : s + chunk, None, :]) ** 2, axis=2)
-            keep = valid & (d2 <= cut * cut)
-            r, o = np.nonzero(keep)
-            rows_out.append(r + s)
-            cols_out.append(idx[r, o] @ strides)
-            vals_out.append(np.exp(-d2[r, o] / (2.0 * ell * ell)))
-        rows = np.concatenate(rows_out) if rows_out else np.zeros(0, np.int64)
-        cols = np.concatenate(cols_out) if cols_out else np.zeros(0, np.int64)
-        vals = np.concatenate(vals_out) if vals_out else np.zeros(0)
-        return sparse.csr_matrix((vals, (rows, cols)), shape=(len(pts), self.n_hinges))
-
     # ------------------------------------------------------------------ update
     def update(
         self,
@@ -323,11 +290,9 @@ class HilbertMap:
             diag = system.diagonal()
             delta = _pcg(system, rhs - gain @ mu0, delta, 1.0 / diag, atol, 500)
         self.mean[block] = mu0 + delta
+        self._diag[block] = diag
         if self.config.update == "diagonal":
-            full = self._diag.copy()
-            full[block] = diag
-            self._diag = full
-            self.precision = sparse.diags(full, format="csr")
+            self.precision = sparse.diags(self._diag, format="csr")
             return
         assert gain is not None
         g = gain.tocoo()
@@ -335,9 +300,6 @@ class HilbertMap:
             (g.data, (block[g.row], block[g.col])), shape=(self.n_hinges, self.n_hinges)
         )
         self.precision = (self.precision + embedded).tocsr()
-        full = self._diag.copy()
-        full[block] = diag
-        self._diag = full
 
     # ------------------------------------------------------------------ predict
     def logit_moments(

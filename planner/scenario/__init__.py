@@ -17,6 +17,7 @@ from anatomap.planner.scenario.model import (
     Tumor,
     Workspace,
     grid_edges,
+    grid_faces,
     validate_scenario_id,
 )
 from anatomap.planner.scenario.store import (
@@ -41,6 +42,7 @@ __all__ = [
     "Workspace",
     "content_hash",
     "grid_edges",
+    "grid_faces",
     "list_scenarios",
     "load_scenario",
     "read_manifest",

@@ -25,6 +25,7 @@ __all__ = [
     "Tumor",
     "Workspace",
     "grid_edges",
+    "grid_faces",
     "validate_scenario_id",
 ]
 
@@ -88,6 +89,18 @@ class Workspace:
     @property
     def n_vertices(self) -> int:
         return len(self.positions_mm)
+
+
+def grid_faces(grid_ij: IntArray) -> IntArray:
+    """Two triangles per complete cell of the workspace grid: a surface for drawing the
+    workspace when no mesh is stored ((F, 3) int64 vertex ids)."""
+    index = {(int(r), int(c)): k for k, (r, c) in enumerate(np.asarray(grid_ij))}
+    faces = []
+    for (r, c), a in index.items():
+        b, d, e = index.get((r, c + 1)), index.get((r + 1, c)), index.get((r + 1, c + 1))
+        if b is not None and d is not None and e is not None:
+            faces += [(a, b, e), (a, e, d)]
+    return np.array(faces, dtype=np.int64).reshape(-1, 3)
 
 
 def grid_edges(grid_ij: IntArray, positions_mm: FloatArray) -> tuple[IntArray, FloatArray]:

@@ -14,7 +14,9 @@ episode on it. It holds
   (for the vertex values ``g(V)``);
 - the tumor points and which of them any workspace cone can reach (detection is
   measured over reachable points; the reachable share is reported);
-- the map's features of the lattice and of the evaluation points.
+- the map's features of the lattice and of the evaluation points;
+- a cache of the sensing poses along each travelled (directed) edge and what each sees
+  (:meth:`World.sense_edge`), so re-travelled edges cost a lookup.
 
 The part a planner may see is split off as :class:`SensingGeometry` (``world.geometry``):
 the workspace, the sensor, the lattice and the cone incidence, but no label, tumor or

@@ -143,7 +143,7 @@ def _geometry(store: Path, scenario_id: str) -> dict[str, Any]:
     from scipy.sparse.csgraph import connected_components
 
     from anatomap.planner.config import SensorConfig
-    from anatomap.planner.scenario import load_scenario, scenario_dir
+    from anatomap.planner.scenario import grid_faces, load_scenario, scenario_dir
 
     try:
         scn = load_scenario(scenario_dir(store, scenario_id))
@@ -155,7 +155,7 @@ def _geometry(store: Path, scenario_id: str) -> dict[str, Any]:
         vertices, faces = scn.surface.vertices_mm, scn.surface.faces
         mesh_source = "surface"
     else:
-        vertices, faces = ws.positions_mm, _grid_faces(ws.grid_ij)
+        vertices, faces = ws.positions_mm, grid_faces(ws.grid_ij)
         mesh_source = "workspace grid"
     full_faces = len(faces)
     vertices, faces = decimate(vertices, faces, MAX_FACES)
@@ -195,17 +195,6 @@ def _geometry(store: Path, scenario_id: str) -> dict[str, Any]:
 
 def _round(a: NDArray[np.floating]) -> Any:
     return np.round(np.asarray(a, dtype=np.float64), 2).tolist()
-
-
-def _grid_faces(grid_ij: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Two triangles per complete cell of the workspace grid (when no mesh is stored)."""
-    index = {(int(r), int(c)): k for k, (r, c) in enumerate(grid_ij)}
-    faces = []
-    for (r, c), a in index.items():
-        b, d, e = index.get((r, c + 1)), index.get((r + 1, c)), index.get((r + 1, c + 1))
-        if b is not None and d is not None and e is not None:
-            faces += [(a, b, e), (a, e, d)]
-    return np.array(faces, dtype=np.int64).reshape(-1, 3)
 
 
 def decimate(

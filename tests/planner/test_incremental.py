@@ -16,7 +16,12 @@ from anatomap.planner.mapping.acquisition import expected_improvement, vertex_va
 from anatomap.planner.planning import make_planner
 from anatomap.planner.sensing.world import build_world
 from anatomap.planner.stopping import map_stop_measures
-from anatomap.planner.testing import tiny_config, tiny_scenario
+from anatomap.planner.testing import (
+    reference_cone_points,
+    reference_features,
+    tiny_config,
+    tiny_scenario,
+)
 
 
 @pytest.mark.parametrize("method", ["ours", "gain-rate"])
@@ -77,7 +82,7 @@ def test_compiled_cone_points_match_numpy() -> None:
     axes = world.normals[k] + rng.normal(0, 0.2, (40, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     got = world.lattice.cone_points(world.cone, apexes, axes)
-    want = world.lattice.cone_points_numpy(world.cone, apexes, axes)
+    want = reference_cone_points(world.lattice, world.cone, apexes, axes)
     assert len(got[1]) > 0
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
@@ -111,6 +116,6 @@ def test_compiled_features_match_numpy() -> None:
     pts = lo + rng.random((500, 3)) * (hi - lo)
     pts[:5] = lo  # corners and faces of the box
     pts[5:10] = hi
-    a, b = m.features(pts), m.features_numpy(pts)
+    a, b = m.features(pts), reference_features(m, pts)
     for x, y in ((a.indptr, b.indptr), (a.indices, b.indices), (a.data, b.data)):
         np.testing.assert_array_equal(x, y)
