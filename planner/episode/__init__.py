@@ -7,6 +7,7 @@ from anatomap.planner.episode.loop import (
     EpisodeResult,
     IterationRecord,
     IterationView,
+    open_episode,
     run_episode,
     start_vertex_for,
 )
@@ -17,6 +18,7 @@ __all__ = [
     "EpisodeResult",
     "IterationRecord",
     "IterationView",
+    "open_episode",
     "run_episode",
     "start_vertex_for",
 ]

@@ -42,6 +42,7 @@ __all__ = [
     "EpisodeResult",
     "IterationRecord",
     "IterationView",
+    "open_episode",
     "run_episode",
     "start_vertex_for",
 ]
@@ -523,6 +524,21 @@ class Episode:
         )
 
 
+def open_episode(
+    world: World, method: str, config: EpisodeConfig, start_vertex: int, seed: int
+) -> Episode:
+    """A new episode of ``method`` on ``world`` at ``start_vertex``, its first pose sensed.
+
+    The one place an episode is set up: :func:`run_episode` (batch evaluation) and the
+    service's planning sessions both call it, so that the same (world, method, config,
+    start, seed) gives the same episode whichever drives it. ``seed`` is the trial's seed
+    (for anything drawn per trial).
+    """
+    ep = Episode(world, config, make_planner(method, config), int(start_vertex))
+    ep.sense_start()
+    return ep
+
+
 def run_episode(
     scenario: Scenario,
     method: str,
@@ -548,13 +564,11 @@ def run_episode(
     should_cancel : polled before every iteration; True raises :class:`EpisodeCancelled`.
     """
     config = config or EpisodeConfig()
-    planner = make_planner(method, config)
     if world is None:
         world = build_world(scenario, config)
     if start_vertex is None:
         start_vertex = start_vertex_for(scenario, seed)
-    ep = Episode(world, config, planner, int(start_vertex))
-    ep.sense_start()
+    ep = open_episode(world, method, config, int(start_vertex), seed)
     while not ep.done:
         if should_cancel is not None and should_cancel():
             raise EpisodeCancelled(f"episode of {method} on {scenario.id} cancelled")
