@@ -143,6 +143,7 @@ class Dispatcher:
             self.settings.workers,
             pidfile=self.settings.worker_pidfile,
             memory_mb=self.settings.worker_memory_mb,
+            nice=self.settings.worker_nice,
             job_timeout_s=self.settings.job_timeout_s,
             cancel_grace_s=self.settings.cancel_grace_s,
         )

@@ -161,12 +161,14 @@ class LocalPool(Executor):
         *,
         pidfile: Path,
         memory_mb: int,
+        nice: int = 10,
         job_timeout_s: float,
         cancel_grace_s: float,
     ) -> None:
         self.size = workers
         self.pidfile = pidfile
         self.memory_mb = memory_mb
+        self.nice = nice
         self.job_timeout_s = job_timeout_s
         self.cancel_grace_s = cancel_grace_s
         self._queue: queue.Queue[tuple[dict[str, Any], Future[Any]] | None] = queue.Queue()
@@ -229,6 +231,7 @@ class LocalPool(Executor):
         env = dict(os.environ)
         env["ANATOMAP_SERVER_PID"] = str(os.getpid())
         env["ANATOMAP_WORKER_MEMORY_MB"] = str(self.memory_mb)
+        env["ANATOMAP_WORKER_NICE"] = str(self.nice)
         return env
 
     def _record_pids(self) -> None:

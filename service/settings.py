@@ -101,6 +101,13 @@ class Settings(BaseSettings):
         description="Address-space limit of each local worker (RLIMIT_AS, MB); a job that "
         "needs more fails with the reason. 0: no limit.",
     )
+    worker_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="CPU priority increment (nice) of each local worker: episodes are batch "
+        "work and yield the CPU to the API's answers. 0: same priority as the server.",
+    )
     job_timeout_s: float = Field(
         default=3600.0,
         gt=0,

@@ -19,6 +19,7 @@ __all__ = ["mcap_tail", "sse_events"]
 
 _DB_CHECK_EVERY_S = 2.0
 _KEEPALIVE_S = 15.0
+_DISCONNECT_CHECK_S = 1.0
 
 
 def _frame(event_id: int | None, event: dict[str, Any]) -> bytes:
@@ -46,7 +47,7 @@ async def sse_events(
     the log, so a client resumes with ``Last-Event-ID``; a finished job replays its log
     and the stream ends. A comment line keeps idle connections alive."""
     tail = EventTail(files.events, after)
-    idle_s = quiet_s = 0.0
+    idle_s = quiet_s = disconnect_at = 0.0
     while True:
         events = tail.poll()  # a stat, plus a small read when the log grew
         for event_id, event in events:
@@ -54,17 +55,23 @@ async def sse_events(
         if tail.finished:
             return
         if events:
-            idle_s = quiet_s = 0.0
+            idle_s = quiet_s = disconnect_at = 0.0
             continue
-        if disconnected is not None and await disconnected():
-            return
         idle_s += poll_s
         quiet_s += poll_s
         if quiet_s >= _KEEPALIVE_S:
             quiet_s = 0.0
             yield KEEPALIVE_COMMENT
+        if disconnected is not None and idle_s >= disconnect_at:
+            # Starlette's streaming response also cancels the stream when the client
+            # leaves; this check (about once a second, not every poll: it costs a task
+            # switch and a cancel scope per stream) covers a quiet stream it missed.
+            disconnect_at = idle_s + _DISCONNECT_CHECK_S
+            if await disconnected():
+                return
         if idle_s >= _DB_CHECK_EVERY_S:
             idle_s = 0.0
+            disconnect_at = 0.0
             job = await asyncio.to_thread(store.get, job_id)
             if job is not None and job.state in TERMINAL_STATES:
                 # The database is final but the log lacks the terminal line (a crash

@@ -10,6 +10,9 @@ writes the outcome as one JSON line to ``OUT_FD``. Before anything else it
   is caught by that check, so no timing leaves an orphan;
 - watches its parent pid from a thread and exits the moment it changes (platforms
   without ``PR_SET_PDEATHSIG``, and belt and braces);
+- lowers its own CPU priority (``nice``, ``ANATOMAP_WORKER_NICE``, default 10): the
+  episodes are batch work, the API's answers are what a client waits for, so on a
+  machine with as many busy workers as cores the server is still scheduled first;
 - caps its address space (``RLIMIT_AS``, ``ANATOMAP_WORKER_MEMORY_MB``), so a job that
   outgrows it fails with ``MemoryError`` (→ ``failed`` with the reason) instead of
   exhausting the machine.
@@ -59,6 +62,12 @@ def _limit_memory(megabytes: int) -> None:
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
 
+def _lower_priority(increment: int) -> None:
+    if increment > 0:
+        with contextlib.suppress(OSError, AttributeError):
+            os.nice(increment)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     fd_in, fd_out = int(args[0]), int(args[1])
@@ -68,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     _limit_memory(int(os.environ.get("ANATOMAP_WORKER_MEMORY_MB", "0") or 0))
+    _lower_priority(int(os.environ.get("ANATOMAP_WORKER_NICE", "10") or 0))
     from anatomap.service.worker import run_job, warm
 
     warm()

@@ -18,6 +18,8 @@ not when the registry is listed.
 
 from __future__ import annotations
 
+import functools
+import sys
 import warnings
 from importlib.metadata import EntryPoint, entry_points
 
@@ -59,7 +61,18 @@ assert tuple(_BUILTIN) == METHODS, "METHODS and the built-in registry disagree"
 
 
 def plugin_entry_points() -> dict[str, EntryPoint]:
-    """The installed ``anatomap.planners`` entry points by name (built-in names skipped)."""
+    """The installed ``anatomap.planners`` entry points by name (built-in names skipped).
+
+    Scanning the installed distributions reads every one's metadata (milliseconds, and
+    the service asks on every job request), so the scan is cached per ``sys.path``: a
+    process sees the plugins installed when it first asked (a new install needs a new
+    process, as for any Python import) or under a changed path.
+    """
+    return dict(_scan_plugins(tuple(sys.path)))
+
+
+@functools.lru_cache(maxsize=4)
+def _scan_plugins(path: tuple[str, ...]) -> tuple[tuple[str, EntryPoint], ...]:
     found: dict[str, EntryPoint] = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         if ep.name in _BUILTIN:
@@ -70,7 +83,7 @@ def plugin_entry_points() -> dict[str, EntryPoint]:
             )
             continue
         found.setdefault(ep.name, ep)
-    return found
+    return tuple(found.items())
 
 
 def available_methods() -> tuple[str, ...]:
