@@ -210,6 +210,22 @@ def gain_per_distance(
     return score, pred
 
 
+def top_k(score: NDArray[np.float64], k: int) -> NDArray[np.int64]:
+    """The indices of the ``k`` largest scores, best first, ties by index: exactly
+    ``np.argsort(-score, kind="stable")[:k]`` at the cost of a partition (a full sort of
+    every vertex's score, twice per candidate of a lookahead, was a tenth of its time)."""
+    n = len(score)
+    if k <= 0 or n == 0:
+        return np.zeros(0, dtype=np.int64)
+    if k >= n:
+        return np.argsort(-score, kind="stable")
+    kth = np.partition(score, n - k)[n - k]  # the k-th largest value
+    above = np.flatnonzero(score > kth)
+    ties = np.flatnonzero(score == kth)[: k - len(above)]
+    chosen = np.sort(np.concatenate([above, ties]))
+    return chosen[np.argsort(-score[chosen], kind="stable")]
+
+
 def unwind(pred: NDArray[np.int32], source: int, target: int) -> list[int]:
     """The path ``source → target`` from a shortest-path predecessor array."""
     path = [int(target)]

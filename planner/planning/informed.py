@@ -44,6 +44,7 @@ from anatomap.planner.planning.base import (
     PlanContext,
     _ei_cost,
     gain_per_distance,
+    top_k,
     unwind,
 )
 from anatomap.planner.stopping import hideable_points
@@ -101,7 +102,7 @@ class GainRate(GoalPlanner):
         path_gain_mm3)``, best first."""
         world = ctx.geometry
         score, pred = gain_per_distance(world, gain, current, self.settings.offset_mm)
-        order = np.argsort(-score, kind="stable")[: self.settings.candidates]
+        order = top_k(score, self.settings.candidates)
         order = order[score[order] > 0]
         if self.settings.path_cost == "ei":  # the paper's edge cost U = dist + λ U_EI
             _, pred = csgraph.dijkstra(
@@ -178,7 +179,7 @@ class GainLookahead(GainRate):
                 csc.indptr, csc.indices, csc.data, seen, weights[seen], world.graph.n
             )
             s2, pred2 = gain_per_distance(world, gain2, v, self.settings.offset_mm)
-            order2 = np.argsort(-s2, kind="stable")[: self.settings.second_k]
+            order2 = top_k(s2, self.settings.second_k)
             rate = rate1
             for u in order2[s2[order2] > 0].tolist():
                 p2 = unwind(pred2, v, u)

@@ -86,3 +86,16 @@ def test_straight_line_chord_is_walked_on_the_surface() -> None:
     )
     assert walked[0] == src and walked[-1] == dst
     assert all((u, v) in edges for u, v in itertools.pairwise(walked))
+
+
+def test_top_k_is_the_stable_argsort_prefix():
+    from anatomap.planner.planning.base import top_k
+
+    rng = np.random.default_rng(3)
+    for n in (1, 5, 40, 3600):
+        for k in (0, 1, 3, 24, n, n + 2):
+            # Coarse values make ties common, including at the k-th place.
+            score = rng.integers(-2, 6, size=n).astype(np.float64) / 3
+            score[rng.random(n) < 0.2] = -1.0
+            expected = np.argsort(-score, kind="stable")[:k]
+            np.testing.assert_array_equal(top_k(score, k), expected)
