@@ -2,6 +2,10 @@
 
 The objects live on ``app.state``, put there by :func:`anatomap.service.app.create_app`; nothing
 is built at import time.
+
+They are ``async def`` although they await nothing: FastAPI runs a plain ``def``
+dependency in its thread pool, and a request with four of them paid four thread hand-offs
+(most of a job submission's server time under load) for what is an attribute read.
 """
 
 from __future__ import annotations
@@ -20,17 +24,17 @@ from anatomap.service.settings import Settings
 __all__ = ["DispatcherDep", "JobStoreDep", "SettingsDep", "require_token"]
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_job_store(request: Request) -> JobStore:
+async def get_job_store(request: Request) -> JobStore:
     store: JobStore = request.app.state.job_store
     return store
 
 
-def get_dispatcher(request: Request) -> Dispatcher:
+async def get_dispatcher(request: Request) -> Dispatcher:
     dispatcher: Dispatcher = request.app.state.dispatcher
     return dispatcher
 
@@ -42,7 +46,7 @@ DispatcherDep = Annotated[Dispatcher, Depends(get_dispatcher)]
 _bearer = HTTPBearer(auto_error=False, description="One of ANATOMAP_API_TOKENS, when set.")
 
 
-def require_token(
+async def require_token(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:

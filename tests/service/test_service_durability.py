@@ -86,7 +86,11 @@ def follow_until_iteration(c, job_id):
 def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None:
     server: Server = make_server("graceful", ANATOMAP_WORKERS="1")
     with server.client() as c:
-        longer = {"stop": {**LONG["stop"], "max_iterations": 150}}  # outlasts the 5 s grace
+        # Never done by its stop rule, so it runs its 1000 iterations (~10 s on the tiny
+        # scenario): it outlasts uvicorn's 5 s grace on any machine.
+        longer = {
+            "stop": {**LONG["stop"], "rule": "map", "map_residual": 0.0, "max_iterations": 1000}
+        }
         job_id = submit(c, "tiny-0-0", seed=8, **longer).json()["id"]
         with c.stream("GET", f"/jobs/{job_id}/events") as stream:  # held open across the stop
             for line in stream.iter_lines():
