@@ -16,7 +16,7 @@ from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import JobConflict, JobNotFound
 from anatomap.service.eventlog import append_event
 from anatomap.service.jobfiles import JobFiles
-from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.jobstore import Job, JobStore, QueueFull
 from anatomap.service.models import JobCreate, JobPublic, Progress
 from anatomap.service.settings import LIMIT_ENV, Settings
 
@@ -97,6 +97,13 @@ def enqueue(
 
     When this returns, the job survives a crash: that is what the 202 promises.
     """
+    queued = store.count("queued")
+    if queued >= settings.max_queue:
+        # A cheap early refusal (no files written and removed again); the insert's
+        # group commit below stays the authority when submissions race.
+        raise QueueFull(
+            f"the job queue is full ({queued} queued, limit {settings.max_queue}); retry later"
+        )
     files = JobFiles.of(settings.jobs_dir, job_id)
     files.dir.mkdir(parents=True, exist_ok=False)
     try:
