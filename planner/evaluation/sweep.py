@@ -256,12 +256,13 @@ def run_evaluation(
     config = config or EpisodeConfig()
     cfg_dict = config.to_dict()
     n_workers = getattr(executor, "_max_workers", None) or 2
-    # A chunk builds its scenario's sensing world once: whole scenarios per chunk when
-    # there are enough of them to keep every worker busy, else split the starts.
-    if len(sources) >= 2 * n_workers:
-        chunk = starts
-    else:
-        chunk = max(1, math.ceil(starts / max(1, n_workers)))
+    # A chunk builds its scenario's sensing world once (about a second), so chunks are
+    # whole scenarios when there are many; with few, a scenario's starts are split so
+    # that there are at least 8 chunks per worker: scenarios differ several-fold in
+    # cost, and the last chunk to finish runs alone (10 whole-scenario chunks on 2
+    # workers left one idle for up to a chunk's time). The trials do not depend on it.
+    splits = max(1, math.ceil(8 * max(1, n_workers) / max(1, len(sources))))
+    chunk = max(1, math.ceil(starts / splits))
     chunks = [
         (src, list(range(s, min(starts, s + chunk))))
         for src in sources
