@@ -37,11 +37,13 @@ from anatomap.planner.sensing.world import SensingResult, World, build_world
 from anatomap.planner.stopping import hideable_points, prior_stop_measures
 
 __all__ = [
+    "Deviation",
     "Episode",
     "EpisodeCancelled",
     "EpisodeResult",
     "IterationRecord",
     "IterationView",
+    "Segment",
     "open_episode",
     "run_episode",
     "start_vertex_for",
@@ -128,6 +130,56 @@ class EpisodeResult:
         return d
 
 
+@dataclass
+class Segment:
+    """The path a planning iteration asks the probe to travel next.
+
+    ``vertices`` is the planner's path cut where execution stops (the replanning
+    budget, the length budget; the probe's own vertex first); ``steps[e]`` is the
+    number of sensing poses along edge ``e`` (``vertices[e] → vertices[e+1]``), at
+    ``t = 1/n … 1`` of it. ``stuck``: the planner found no path (the iteration ends the
+    episode).
+    """
+
+    iteration: int
+    goal: int
+    vertices: list[int]
+    steps: list[int]
+    stuck: bool = False
+
+    def poses(self, world: World) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray]:
+        """The sensing poses in order: apexes (P, 3) mm, unit axes (P, 3) and each
+        pose's edge index (P,), interpolated as the simulated sensor interpolates them."""
+        apexes, axes, edge = [], [], []
+        for e, ((u, v), n) in enumerate(
+            zip(itertools.pairwise(self.vertices), self.steps, strict=True)
+        ):
+            t = np.arange(1, n + 1) / n
+            a, b = world.positions_mm[u], world.positions_mm[v]
+            apexes.append(a + t[:, None] * (b - a))
+            ax = (1 - t)[:, None] * world.normals[u] + t[:, None] * world.normals[v]
+            axes.append(ax / np.linalg.norm(ax, axis=1, keepdims=True))
+            edge.append(np.full(n, e, dtype=np.int64))
+        if not apexes:
+            z = np.zeros((0, 3))
+            return z, z.copy(), np.zeros(0, dtype=np.int64)
+        return np.concatenate(apexes), np.concatenate(axes), np.concatenate(edge)
+
+    @property
+    def n_poses(self) -> int:
+        return int(sum(self.steps))
+
+
+@dataclass
+class Deviation:
+    """The probe left the plan: it is at ``position_mm``, nearest workspace vertex
+    ``vertex``, where it sensed ``reading`` (one pose; None: nothing)."""
+
+    vertex: int
+    position_mm: NDArray[np.float64]
+    reading: SensingResult | None = None
+
+
 def start_vertex_for(scenario: Scenario, seed: int) -> int:
     """The start vertex drawn uniformly from the workspace with ``seed``."""
     rng = np.random.default_rng([int(seed), 0x57A27])
@@ -151,6 +203,11 @@ class Episode:
     them): :meth:`update_map` then :meth:`evaluate_ei` (the map's view now),
     :meth:`context` (what a planner sees), :meth:`execute` (move and sense).
     """
+
+    #: The segment planned and not yet executed, with its iteration's record so far.
+    _planned: tuple[Segment, IterationRecord] | None = None
+    #: The map stop rule's residual fraction at the last plan (NaN before).
+    last_residual_fraction: float = float("nan")
 
     def __init__(self, world: World, config: EpisodeConfig, planner: Planner, start: int) -> None:
         n = world.graph.n
@@ -366,49 +423,41 @@ class Episode:
         self._stop_observed = self.observed.copy()
         return float(new_w.sum()), float(gain.max()) if len(gain) else 0.0
 
-    def execute(self, path: list[int], budget_mm: float) -> tuple[list[int], bool]:
-        """Move along ``path`` sensing every step; stop after ``budget_mm`` (at a vertex),
-        at the path's end, or when the target is met. Returns (vertices reached, met)."""
+    # ------------------------------------------------------------------ stepping
+    #
+    # One iteration is plan() → (the probe moves and senses) → advance()/observe().
+    # run_episode and step() sense in simulation (world.sense_edge against the truth);
+    # a planning session gets the same Segment, lets a robot (or a client-side
+    # simulator) sense along it, and reports what was sensed through observe(). Both
+    # go through _traverse(), so there is one loop.
+
+    def segment_for(self, path: list[int], budget_mm: float) -> list[int]:
+        """The prefix of ``path`` that execution would cover: up to the first vertex at
+        which ``budget_mm`` have been travelled or the episode's length budget is spent
+        (the same arithmetic as the traversal, so the two agree exactly)."""
         w = self.world
-        step = self.config.planner.step_mm
-        travelled = 0.0
-        reached = [path[0]]
+        travelled, length = 0.0, self.length_mm
+        out = [path[0]]
         for u, v in itertools.pairwise(path):
-            a, b = w.positions_mm[u], w.positions_mm[v]
-            seg = float(np.linalg.norm(b - a))
-            n = max(1, int(np.ceil(seg / step - 1e-9)))
-            t = np.arange(1, n + 1) / n
-            res, apexes = w.sense_edge(u, v, n, self.detected)
-            arcs = self.length_mm + t * seg
-            met = self.absorb(res, arcs)
-            if met:
-                k = int(np.searchsorted(arcs, self.crossed_at or arcs[-1]))
-                frac = t[min(k, n - 1)]
-                self.length_mm += frac * seg
-                self.positions.append(apexes[min(k, n - 1)].copy())
-                if frac >= 1.0 - 1e-12:
-                    reached.append(v)
-                    self.path.append(v)
-                    self.current = v
-                return reached, True
-            self.length_mm += seg
+            seg = float(np.linalg.norm(w.positions_mm[v] - w.positions_mm[u]))
+            length += seg
             travelled += seg
-            reached.append(v)
-            self.path.append(v)
-            self.positions.append(b.copy())
-            self.current = v
-            if travelled >= budget_mm - 1e-9 or self.length_mm >= self.config.stop.max_length_mm:
+            out.append(v)
+            if travelled >= budget_mm - 1e-9 or length >= self.config.stop.max_length_mm:
                 break
-        return reached, False
+        return out
 
-    def step(self) -> IterationRecord | None:
-        """One planning iteration: update the map, measure, plan, execute.
-
-        Returns the iteration's record, or None when the map stop rule ended the episode
-        before planning. Sets :attr:`stop_reason` when the episode is over.
-        """
+    def plan(self) -> Segment | None:
+        """The first half of an iteration: update the map with what was sensed since
+        the last one, evaluate EI and the stop measures, and ask the planner for the
+        next path, cut where execution would stop (the replanning budget, the length
+        budget). Returns the :class:`Segment` to execute, or None when the map stop
+        rule ended the episode (:attr:`stop_reason` is then ``"map"``). Complete the
+        iteration with :meth:`advance` (simulated sensing) or :meth:`observe`."""
         if self.done:
             raise RuntimeError(f"the episode is over ({self.stop_reason})")
+        if self._planned is not None:
+            raise RuntimeError("a segment is planned and not yet executed")
         world, config, stop = self.world, self.config, self.config.stop
         self.iteration += 1
         t0 = time.perf_counter()
@@ -422,6 +471,7 @@ class Episode:
         hide_frac = hide / max(1, len(self.observed))
         t_stop = (time.perf_counter() - t0) * 1e3
         ref = self._stop_ref
+        self.last_residual_fraction = residual / ref[0] if ref[0] else 0.0
         if stop.rule == "map" and stop.map_says_done(
             residual / ref[0], best_cone / ref[1], hide_frac
         ):
@@ -430,36 +480,94 @@ class Episode:
         t0 = time.perf_counter()
         path, goal = self.planner.next_path(self.context(), self.current)
         t_search = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
         replan_mm = self.planner.replan_mm
         budget = float("inf") if replan_mm is None else float(replan_mm)
-        if len(path) < 2:
-            segment, met = [self.current], False
-            self.stop_reason = "stuck"
-        else:
-            segment, met = self.execute(path, budget)
-        t_sense = (time.perf_counter() - t0) * 1e3
+        vertices = [self.current] if len(path) < 2 else self.segment_for(list(path), budget)
         rec = IterationRecord(
             iteration=self.iteration,
             arc_length_mm=self.length_mm,
             detection_fraction=self.detection,
             max_ei=float(self.g.max()) if len(self.g) else 0.0,
             goal_vertex=goal,
-            segment=segment,
+            segment=[],
             map_update_ms=t_map,
             ei_ms=t_ei,
             vertex_values_ms=t_vv,
             search_ms=t_search,
-            sensing_ms=t_sense,
+            sensing_ms=0.0,
             new_points=n_new,
             stop_ms=t_stop,
             residual_mm3=residual,
             best_cone_mm3=best_cone,
             hideable_mm3=hide * config.map.lattice_mm**3,
         )
+        seg = Segment(
+            iteration=self.iteration,
+            goal=int(goal),
+            vertices=[int(v) for v in vertices],
+            steps=self._steps(vertices),
+            stuck=len(path) < 2,
+        )
+        self._planned = (seg, rec)
+        return seg
+
+    @property
+    def planned(self) -> Segment | None:
+        """The segment planned and not yet executed (None between iterations)."""
+        return None if self._planned is None else self._planned[0]
+
+    def _steps(self, vertices: list[int]) -> list[int]:
+        """Sensing poses per edge: every ``step_mm`` along it, at ``t = 1/n … 1``."""
+        w, step = self.world, self.config.planner.step_mm
+        out = []
+        for u, v in itertools.pairwise(vertices):
+            seg = float(np.linalg.norm(w.positions_mm[v] - w.positions_mm[u]))
+            out.append(max(1, int(np.ceil(seg / step - 1e-9))))
+        return out
+
+    def _traverse(
+        self, u: int, v: int, n: int, res: SensingResult, apexes: NDArray, reached: list[int]
+    ) -> bool:
+        """Travel edge ``u → v`` whose ``n`` poses sensed ``res`` (apexes ``apexes``);
+        stop inside it when the target is met (the oracle stop). True when met."""
+        w = self.world
+        a, b = w.positions_mm[u], w.positions_mm[v]
+        seg = float(np.linalg.norm(b - a))
+        t = np.arange(1, n + 1) / n
+        arcs = self.length_mm + t * seg
+        met = self.absorb(res, arcs)
+        if met:
+            k = int(np.searchsorted(arcs, self.crossed_at or arcs[-1]))
+            frac = t[min(k, n - 1)]
+            self.length_mm += frac * seg
+            self.positions.append(apexes[min(k, n - 1)].copy())
+            if frac >= 1.0 - 1e-12:
+                reached.append(v)
+                self.path.append(v)
+                self.current = v
+            return True
+        self.length_mm += seg
+        reached.append(v)
+        self.path.append(v)
+        self.positions.append(b.copy())
+        self.current = v
+        return False
+
+    def _finish(self, reached: list[int], met: bool, sensing_ms: float) -> IterationRecord:
+        """Close the planned iteration: its record, the timings, the stop reason."""
+        assert self._planned is not None
+        seg, rec = self._planned
+        self._planned = None
+        if seg.stuck:
+            self.stop_reason = "stuck"
+        rec.arc_length_mm = self.length_mm
+        rec.detection_fraction = self.detection
+        rec.segment = reached
+        rec.sensing_ms = sensing_ms
         self.records.append(rec)
         for key in self.timings:
             self.timings[key] += getattr(rec, key)
+        stop = self.config.stop
         if met:
             self.stop_reason = "target"
         elif self.length_mm >= stop.max_length_mm:
@@ -467,6 +575,110 @@ class Episode:
         elif self.iteration >= stop.max_iterations:
             self.stop_reason = "iteration_budget"
         return rec
+
+    def advance(self) -> IterationRecord:
+        """Execute the planned segment in simulation: sense along every edge against
+        the world's truth (:meth:`World.sense_edge`), then close the iteration."""
+        if self._planned is None:
+            raise RuntimeError("no segment is planned: call plan() first")
+        seg = self._planned[0]
+        t0 = time.perf_counter()
+        reached, met = [seg.vertices[0]], False
+        for (u, v), n in zip(itertools.pairwise(seg.vertices), seg.steps, strict=True):
+            res, apexes = self.world.sense_edge(u, v, n, self.detected)
+            if self._traverse(u, v, n, res, apexes, reached):
+                met = True
+                break
+        return self._finish(reached, met, (time.perf_counter() - t0) * 1e3)
+
+    def observe(
+        self,
+        readings: list[SensingResult],
+        *,
+        deviation: Deviation | None = None,
+    ) -> IterationRecord:
+        """Close the planned iteration with what the probe reported: ``readings`` are
+        the planned sensing poses it visited, in order from the first (a prefix of
+        :meth:`Segment.poses`; each a one-pose :class:`SensingResult`: the lattice ids
+        it observed and the tumor points it detected). When every pose of an edge is
+        reported the edge is travelled exactly as in simulation (so a robot that follows
+        the plan gives the batch episode's path and lengths). ``deviation``: where the
+        probe is now, when it left the plan (the readings must then end on a vertex or
+        at the deviation); its own reading is absorbed there."""
+        if self._planned is None:
+            raise RuntimeError("no segment is planned: call plan() first")
+        seg = self._planned[0]
+        t0 = time.perf_counter()
+        reached, met, k = [seg.vertices[0]], False, 0
+        edges = list(zip(itertools.pairwise(seg.vertices), seg.steps, strict=True))
+        for (u, v), n in edges:
+            if k >= len(readings):
+                break
+            got = readings[k : k + n]
+            k += len(got)
+            apexes = self.world.edge_poses(u, v, n).apexes
+            if len(got) == n:
+                res = SensingResult(
+                    observed=np.concatenate([r.observed for r in got]),
+                    tumor_hits=[h for r in got for h in r.tumor_hits],
+                )
+                if self._traverse(u, v, n, res, apexes, reached):
+                    met = True
+                    break
+                continue
+            # The probe stopped inside this edge: the poses it reached count, at their
+            # arc lengths; it is then wherever the deviation says.
+            a, b = self.world.positions_mm[u], self.world.positions_mm[v]
+            edge_len = float(np.linalg.norm(b - a))
+            t = np.arange(1, len(got) + 1) / n
+            res = SensingResult(
+                observed=np.concatenate([r.observed for r in got]),
+                tumor_hits=[h for r in got for h in r.tumor_hits],
+            )
+            met = self.absorb(res, self.length_mm + t * edge_len)
+            if met:
+                j = int(np.searchsorted(self.length_mm + t * edge_len, self.crossed_at or 0.0))
+                self.length_mm += t[min(j, len(got) - 1)] * edge_len
+                self.positions.append(apexes[min(j, len(got) - 1)].copy())
+            else:
+                self.length_mm += t[-1] * edge_len
+                self.positions.append(apexes[len(got) - 1].copy())
+            break
+        if not met and deviation is not None:
+            pos = np.asarray(deviation.position_mm, dtype=np.float64)
+            self.length_mm += float(np.linalg.norm(pos - self.positions[-1]))
+            self.positions.append(pos.copy())
+            if deviation.vertex != self.current:
+                reached.append(int(deviation.vertex))
+                self.path.append(int(deviation.vertex))
+            self.current = int(deviation.vertex)
+            if deviation.reading is not None:
+                met = self.absorb(deviation.reading, np.array([self.length_mm]))
+        return self._finish(reached, met, (time.perf_counter() - t0) * 1e3)
+
+    def execute(self, path: list[int], budget_mm: float) -> tuple[list[int], bool]:
+        """Move along ``path`` sensing every step (in simulation); stop after
+        ``budget_mm`` (at a vertex), at the path's end, or when the target is met.
+        Returns (vertices reached, met). The finer step the figure snapshot uses; the
+        loop itself goes through :meth:`plan` and :meth:`advance`."""
+        vertices = self.segment_for(path, budget_mm)
+        reached, met = [vertices[0]], False
+        for (u, v), n in zip(itertools.pairwise(vertices), self._steps(vertices), strict=True):
+            res, apexes = self.world.sense_edge(u, v, n, self.detected)
+            if self._traverse(u, v, n, res, apexes, reached):
+                met = True
+                break
+        return reached, met
+
+    def step(self) -> IterationRecord | None:
+        """One planning iteration in simulation: :meth:`plan`, then :meth:`advance`.
+
+        Returns the iteration's record, or None when the map stop rule ended the episode
+        before planning. Sets :attr:`stop_reason` when the episode is over.
+        """
+        if self.plan() is None:
+            return None
+        return self.advance()
 
     def view(self, record: IterationRecord) -> IterationView:
         """What ``on_iteration`` callbacks see (the arrays are the episode's own)."""
@@ -572,7 +784,9 @@ def run_episode(
     while not ep.done:
         if should_cancel is not None and should_cancel():
             raise EpisodeCancelled(f"episode of {method} on {scenario.id} cancelled")
-        rec = ep.step()
-        if rec is not None and on_iteration is not None:
+        if ep.plan() is None:  # the map stop rule ended it
+            break
+        rec = ep.advance()  # sense along the segment in simulation
+        if on_iteration is not None:
             on_iteration(ep.view(rec))
     return ep.result(method=method, seed=seed)
