@@ -1,0 +1,832 @@
+"""Planning sessions: an episode stepped by a robot (or a simulator) over REST.
+
+A session is one :class:`~anatomap.planner.episode.Episode`, opened by
+:func:`~anatomap.planner.episode.open_episode` exactly as a batch trial is, and stepped
+with :meth:`Episode.plan` (→ the next :class:`Segment`) and :meth:`Episode.observe` /
+:meth:`Episode.advance` (what was sensed along it). This module is the part that runs
+inside the session process (:mod:`anatomap.service.sessionproc`): validation of reported
+observations, their snapping onto the query lattice, the durable observation log and the
+rebuild of a session by replaying it.
+
+Files, under ``<data_dir>/sessions/<id>/``:
+
+====================  =====================================================================
+``session.json``      the creation request, normalised (scenario or inline workspace,
+                      method, config, seed, start vertex, start reading); written atomically
+``observations.jsonl``  the observation log, the session's source of truth: one fsync'd
+                      line per applied observation (its ``seq``, the body's sha256, the
+                      normalised readings: lattice ids and labels per pose, the deviation
+                      vertex), appended before the answer is sent; a torn last line is cut
+``events.jsonl``      SSE events (``state``, ``iteration``), as for jobs
+``log.mcap``          the Foxglove log (the job channels), rewritten when a session is
+                      rebuilt; ``.size`` sidecar while it is open
+====================  =====================================================================
+
+Replaying the log through the same code gives the same episode: BLAS runs on one thread
+in the session process (as in batch evaluation), and each answer's hash is kept in the log
+and checked on replay.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import io
+import itertools
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import ValidationError
+
+from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.episode import (
+    Deviation,
+    Episode,
+    Segment,
+    open_episode,
+    start_vertex_for,
+)
+from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
+from anatomap.planner.evaluation.sweep import trial_record
+from anatomap.planner.scenario import (
+    LABEL_ORGAN,
+    Anatomy,
+    LabelVolume,
+    Scenario,
+    Workspace,
+    load_scenario,
+    read_manifest,
+    scenario_dir,
+)
+from anatomap.planner.sensing.world import SensingResult, World, build_world
+from anatomap.planner.storage import atomic_write_json
+from anatomap.service.errors import validation_body
+from anatomap.service.eventlog import append_event, repair
+from anatomap.service.mcaplog import McapLog
+from anatomap.service.sessions_models import ObservationIn, Reading
+
+__all__ = ["Answer", "Limits", "LiveSession", "SessionFiles", "create_session", "load_session"]
+
+MM = 1e-3
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The session limits of :class:`~anatomap.service.settings.Settings` (plain data)."""
+
+    max_points: int = 200_000
+    max_poses: int = 2_000
+    snap_tolerance_mm: float = 0.5
+    deviation_tolerance_mm: float = 10.0
+
+
+@dataclass(frozen=True)
+class Answer:
+    """An HTTP answer built in the session process."""
+
+    status: int
+    body: bytes
+    media_type: str = "application/json"
+
+    @classmethod
+    def json(cls, status: int, doc: Any) -> Answer:
+        return cls(status, _dumps(doc))
+
+
+def _dumps(doc: Any) -> bytes:
+    return json.dumps(doc, separators=(",", ":"), allow_nan=False, default=_plain).encode()
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+
+def _error(status: int, field: str, msg: str, kind: str = "value_error") -> Answer:
+    loc: list[str | int] = ["body", *[int(p) if p.isdigit() else p for p in field.split(".")]]
+    error = "ObservationError" if status == 422 else "SessionConflict"
+    return Answer.json(
+        status,
+        {
+            "detail": f"{field}: {msg}",
+            "error": error,
+            "errors": [{"loc": loc, "field": field, "type": kind, "msg": msg}]
+            if status == 422
+            else None,
+        },
+    )
+
+
+class Rejected(Exception):
+    """An observation refused before anything changed (the answer says why)."""
+
+    def __init__(self, answer: Answer) -> None:
+        super().__init__(answer.body.decode())
+        self.answer = answer
+
+
+@dataclass(frozen=True)
+class SessionFiles:
+    dir: Path
+
+    @property
+    def spec(self) -> Path:
+        return self.dir / "session.json"
+
+    @property
+    def observations(self) -> Path:
+        return self.dir / "observations.jsonl"
+
+    @property
+    def events(self) -> Path:
+        return self.dir / "events.jsonl"
+
+    @property
+    def mcap(self) -> Path:
+        return self.dir / "log.mcap"
+
+
+# ----------------------------------------------------------------------------- worlds
+
+_SCENARIOS: BoundedCache[tuple[str, str], Scenario] = BoundedCache(SCENARIO_CACHE_SIZE)
+
+
+def _stored_scenario(store: Path, scenario_id: str) -> Scenario:
+    directory = scenario_dir(store, scenario_id)
+    try:
+        key = (str(directory), str(read_manifest(directory).get("content_sha256")))
+    except ScenarioNotFound:
+        raise ScenarioNotFound(f"no scenario {scenario_id!r} in the store") from None
+    return _SCENARIOS.get_or_create(key, lambda: load_scenario(directory))
+
+
+def inline_scenario(spec: dict[str, Any], config: EpisodeConfig) -> Scenario:
+    """A scenario of an inline workspace and anatomy box, without truth: every point of
+    the box is tissue (the query lattice is the box's lattice within sensor reach), no
+    tumor is known, and there are no evaluation points."""
+    ws = spec["workspace"]
+    pos = np.asarray(ws["positions_mm"], dtype=np.float64)
+    normals = np.asarray(ws["normals"], dtype=np.float64)
+    if normals.shape != pos.shape:
+        raise ConfigError(f"workspace.normals: {len(normals)} normals for {len(pos)} positions_mm")
+    norms = np.linalg.norm(normals, axis=1)
+    if np.any(norms < 1e-9):
+        raise ConfigError("workspace.normals: a normal has zero length")
+    normals = normals / norms[:, None]
+    edges = np.asarray(ws["edges"], dtype=np.int64).reshape(-1, 2)
+    n = len(pos)
+    if edges.min() < 0 or edges.max() >= n:
+        raise ConfigError(f"workspace.edges: vertex index out of range 0..{n - 1}")
+    if np.any(edges[:, 0] == edges[:, 1]):
+        raise ConfigError("workspace.edges: an edge joins a vertex to itself")
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    lengths = np.linalg.norm(pos[edges[:, 0]] - pos[edges[:, 1]], axis=1)
+    grid = ws.get("grid_ij")
+    grid_ij = (
+        np.asarray(grid, dtype=np.int64)
+        if grid is not None
+        else np.stack([np.arange(n), np.zeros(n, dtype=np.int64)], axis=1)
+    )
+    if len(grid_ij) != n:
+        raise ConfigError(f"workspace.grid_ij: {len(grid_ij)} rows for {n} positions_mm")
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in spec["anatomy_box_mm"])
+    if np.any(hi <= lo):
+        raise ConfigError("anatomy_box_mm: the second corner must exceed the first on every axis")
+    sp = config.map.lattice_mm
+    shape = tuple(int(s) for s in np.ceil((hi - lo) / sp).astype(np.int64) + 2)
+    if math.prod(shape) > 50_000_000:
+        raise ConfigError("anatomy_box_mm: the box is too large for map.lattice_mm")
+    affine = np.eye(4)
+    affine[:3, :3] *= sp
+    affine[:3, 3] = lo - sp / 2
+    truth = LabelVolume(np.full(shape, LABEL_ORGAN, dtype=np.uint8), affine)
+    try:
+        return Scenario(
+            id="inline",
+            workspace=Workspace(pos, normals, edges, lengths.astype(np.float64), grid_ij),
+            tumors=(),
+            truth=truth,
+            anatomy=Anatomy(lo, hi, np.zeros((0, 3)), np.zeros(0, dtype=bool)),
+            meta={"source": "inline session workspace"},
+        )
+    except ScenarioError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+# ----------------------------------------------------------------------------- session
+
+
+class LiveSession:
+    """One session in memory: its world, its episode and what it answered."""
+
+    def __init__(
+        self,
+        session_id: str,
+        files: SessionFiles,
+        spec: dict[str, Any],
+        store: Path,
+        limits: Limits,
+    ) -> None:
+        self.id = session_id
+        self.files = files
+        self.spec = spec
+        self.limits = limits
+        self.config = EpisodeConfig.from_dict(spec["config"])
+        if spec.get("scenario_id") is not None:
+            self.scenario = _stored_scenario(store, spec["scenario_id"])
+            self.has_truth = True
+        else:
+            self.scenario = inline_scenario(spec, self.config)
+            self.has_truth = False
+        truth_world = build_world(self.scenario, self.config)
+        self.truth_world = truth_world
+        # The session's own view of the world: the shared geometry and caches, but its
+        # own lattice labels (what the probe reported; the truth where it simulated).
+        world = copy.copy(truth_world)
+        world.query_labels = (
+            truth_world.query_labels.copy()
+            if self.has_truth
+            else np.zeros(len(truth_world.query_points_mm), dtype=bool)
+        )
+        self.world = world
+        self.method = str(spec["method"])
+        self.seed = int(spec["seed"])
+        self.start = int(spec["start_vertex"])
+        self.last_seq: int | None = None
+        self.answers: dict[int, tuple[str, bytes]] = {}
+        self._ignored = 0
+        self.created_at = float(spec.get("created_at", time.time()))
+        self._result: dict[str, Any] | None = None
+        self.log: McapLog | None = None
+        start_reading = spec.get("start_reading")
+        if start_reading is not None or not self.has_truth:
+            ids, labels = _decode(start_reading)
+            self._set_labels(ids, labels)
+            hits = self._truth_hits_at(
+                truth_world.positions_mm[self.start], truth_world.normals[self.start]
+            )
+
+            def start_sense(apexes: Any, axes: Any, undetected: Any) -> SensingResult:
+                return SensingResult(observed=ids, tumor_hits=[hits])
+
+            world.sense = start_sense  # type: ignore[method-assign,assignment]
+        self.ep: Episode = open_episode(world, self.method, self.config, self.start, self.seed)
+        if not self.has_truth:
+            # Without truth there is no detection target: only the map rule can stop it.
+            self.ep.target_met = lambda: False  # type: ignore[method-assign]
+            self.ep.crossed_at, self.ep.stop_reason = None, ""
+        self.segment: Segment | None = None
+        self._plan()
+
+    # -------------------------------------------------------------- stepping
+
+    def _plan(self) -> None:
+        """Plan the next segment (ending the episode when the planner is stuck)."""
+        ep = self.ep
+        self.segment = None
+        while not ep.done:
+            seg = ep.plan()
+            if seg is None:
+                return
+            if seg.stuck:
+                self._log_iteration(ep.observe([]))
+                continue
+            self.segment = seg
+            return
+
+    def _set_labels(self, ids: NDArray[np.int64], labels: NDArray[np.bool_]) -> None:
+        if len(ids):
+            self.world.query_labels[ids] = labels
+
+    def _truth_hits_at(self, apex: NDArray, axis: NDArray) -> NDArray[np.int64]:
+        if not self.has_truth:
+            return np.zeros(0, dtype=np.int64)
+        undetected = np.flatnonzero(self.truth_world.tumor_reachable & ~self.ep_detected())
+        res = self.truth_world.sense(apex[None], axis[None], undetected)
+        return res.tumor_hits[0]
+
+    def ep_detected(self) -> NDArray[np.bool_]:
+        ep = getattr(self, "ep", None)
+        if ep is None:
+            return np.zeros(len(self.truth_world.tumor_points_mm), dtype=bool)
+        return ep.detected
+
+    def apply(self, record: dict[str, Any]) -> None:
+        """Apply one normalised observation (from a request or from the log)."""
+        ep, seg = self.ep, self.segment
+        assert seg is not None
+        if record.get("simulate"):
+            rec = ep.advance()
+        else:
+            readings: list[SensingResult] = []
+            detected = ep.detected.copy()
+            poses = []
+            for (u, v), n in zip(itertools.pairwise(seg.vertices), seg.steps, strict=True):
+                ep_poses = self.truth_world.edge_poses(u, v, n) if self.has_truth else None
+                for j in range(n):
+                    poses.append((ep_poses, j))
+            for k, item in enumerate(record["poses"]):
+                ids, labels = _decode(item)
+                self._set_labels(ids, labels)
+                hits = np.zeros(0, dtype=np.int64)
+                edge_poses, j = poses[k]
+                if edge_poses is not None:
+                    hits = edge_poses.tumor_ids[j]
+                    hits = hits[~detected[hits]]
+                    detected[hits] = True
+                readings.append(SensingResult(observed=ids, tumor_hits=[hits]))
+            deviation = None
+            dev = record.get("deviation")
+            if dev is not None:
+                vertex = int(dev["vertex"])
+                position = np.asarray(dev["position_mm"], dtype=np.float64)
+                reading = None
+                if "ids" in dev:
+                    ids, labels = _decode(dev)
+                    self._set_labels(ids, labels)
+                    hits = np.zeros(0, dtype=np.int64)
+                    if self.has_truth:
+                        tw = self.truth_world
+                        undetected = np.flatnonzero(tw.tumor_reachable & ~detected)
+                        sensed = tw.sense(position[None], tw.normals[vertex][None], undetected)
+                        hits = sensed.tumor_hits[0]
+                    reading = SensingResult(observed=ids, tumor_hits=[hits])
+                deviation = Deviation(vertex=vertex, position_mm=position, reading=reading)
+            rec = ep.observe(readings, deviation=deviation)
+        self._log_iteration(rec)
+        self._plan()
+
+    def _log_iteration(self, rec: Any) -> None:
+        if self.log is not None:
+            self.log.iteration(self.ep.view(rec))
+
+    # -------------------------------------------------------------- requests
+
+    def normalise(self, obs: ObservationIn) -> dict[str, Any]:
+        """Check an observation against the session; its normalised record (lattice
+        ids and labels per pose, the deviation's vertex). Raises :class:`Rejected` (422
+        naming the field, or 409) before anything changes."""
+        self._ignored = 0
+        record = self._normalise(obs)
+        record["ignored"] = self._ignored
+        return record
+
+    def _normalise(self, obs: ObservationIn) -> dict[str, Any]:
+        lim = self.limits
+        if self.ep.done or self.segment is None:
+            raise Rejected(_error(409, "seq", f"the session is over ({self.ep.stop_reason})"))
+        seg = self.segment
+        if obs.segment is not None and obs.segment != seg.iteration:
+            raise Rejected(
+                _error(
+                    409,
+                    "segment",
+                    f"reports on segment {obs.segment} but the current segment is {seg.iteration}",
+                )
+            )
+        if obs.simulate:
+            if obs.poses or obs.deviation is not None:
+                raise Rejected(
+                    _error(422, "simulate", "give simulate or poses/deviation, not both")
+                )
+            if not self.has_truth:
+                raise Rejected(
+                    _error(422, "simulate", "this session has no ground truth to sense against")
+                )
+            return {"seq": obs.seq, "simulate": True}
+        if not obs.poses and obs.deviation is None:
+            raise Rejected(
+                _error(422, "poses", "report the visited poses, a deviation, or simulate: true")
+            )
+        n_poses = seg.n_poses
+        if len(obs.poses) > min(n_poses, lim.max_poses):
+            raise Rejected(
+                _error(
+                    422,
+                    "poses",
+                    f"{len(obs.poses)} poses reported; the segment has {n_poses} "
+                    f"(at most {lim.max_poses} per observation, "
+                    "ANATOMAP_SESSION_MAX_POSES)",
+                )
+            )
+        total = sum(len(p.points_mm) for p in obs.poses)
+        total += len(obs.deviation.points_mm) if obs.deviation is not None else 0
+        if total > lim.max_points:
+            raise Rejected(
+                _error(
+                    422,
+                    "poses",
+                    f"{total} points in this observation; at most {lim.max_points} "
+                    "(ANATOMAP_SESSION_MAX_POINTS)",
+                )
+            )
+        poses = []
+        for k, pose in enumerate(obs.poses):
+            if pose.index != k:
+                raise Rejected(
+                    _error(
+                        422,
+                        f"poses.{k}.index",
+                        f"expected {k}, got {pose.index}: the visited poses are the "
+                        "segment's poses in order, from the first",
+                    )
+                )
+            poses.append(self._snap(pose, f"poses.{k}"))
+        record: dict[str, Any] = {"seq": obs.seq, "poses": poses}
+        dev = obs.deviation
+        ends_inside = 0 < len(poses) < n_poses and not _ends_on_vertex(seg, len(poses))
+        if dev is not None or ends_inside:
+            w = self.truth_world
+            if dev is not None:
+                position = np.asarray(dev.position_mm, dtype=np.float64)
+            else:
+                apexes, _, _ = seg.poses(w)
+                position = apexes[len(poses) - 1]
+            dist, vertex = w.vertex_tree.query(position)
+            if dist > lim.deviation_tolerance_mm:
+                raise Rejected(
+                    _error(
+                        422,
+                        "deviation.position_mm",
+                        f"{dist:.1f} mm from the nearest workspace vertex (tolerance "
+                        f"{lim.deviation_tolerance_mm:g} mm, "
+                        "ANATOMAP_SESSION_DEVIATION_TOLERANCE_MM)",
+                    )
+                )
+            entry: dict[str, Any] = {"vertex": int(vertex), "position_mm": position.tolist()}
+            if dev is not None and (dev.points_mm or dev.labels is not None):
+                entry.update(self._snap(dev, "deviation"))
+            record["deviation"] = entry
+        return record
+
+    def _snap(self, reading: Reading, where: str) -> dict[str, Any]:
+        entry, ignored = snap_reading(self.scenario, self.world, self.limits, reading, where)
+        self._ignored += ignored
+        return entry
+
+    # -------------------------------------------------------------- answers
+
+    def summary(self) -> dict[str, Any]:
+        ep = self.ep
+        frac = ep.last_residual_fraction
+        return {
+            "iteration": ep.iteration,
+            "max_ei": float(ep.g.max()) if len(ep.g) else 0.0,
+            "residual_fraction": float(frac) if math.isfinite(frac) else 1.0,
+            "arc_length_mm": float(ep.length_mm),
+            "observed_points": int(ep.observed.sum()),
+            "detection_fraction": float(ep.detection) if self.has_truth else None,
+        }
+
+    def segment_doc(self) -> dict[str, Any] | None:
+        seg = self.segment
+        if seg is None:
+            return None
+        w = self.truth_world
+        apexes, axes, _ = seg.poses(w)
+        vp = w.positions_mm[seg.vertices]
+        return {
+            "iteration": seg.iteration,
+            "goal": seg.goal,
+            "vertices": seg.vertices,
+            "steps": seg.steps,
+            "positions_mm": apexes.tolist(),
+            "positions_m": (apexes * MM).tolist(),
+            "axes": axes.tolist(),
+            "vertex_positions_mm": vp.tolist(),
+            "vertex_positions_m": (vp * MM).tolist(),
+        }
+
+    def step_doc(self, seq: int | None, ignored: int = 0) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "seq": seq,
+            "segment": self.segment_doc(),
+            "summary": self.summary(),
+            "done": self.ep.done,
+            "stop_reason": self.ep.stop_reason,
+            "ignored_points": ignored,
+        }
+
+    def public(self) -> dict[str, Any]:
+        base = f"/sessions/{self.id}"
+        links = {
+            "self": base,
+            "observations": f"{base}/observations",
+            "map": f"{base}/map",
+            "events": f"{base}/events",
+            "log": f"{base}/log.mcap",
+        }
+        if self.has_truth:
+            links["result"] = f"{base}/result"
+        return {
+            **self.step_doc(self.last_seq),
+            "state": "done" if self.ep.done else "active",
+            "scenario_id": self.spec.get("scenario_id"),
+            "method": self.method,
+            "seed": self.seed,
+            "start_vertex": self.start,
+            "created_at": self.created_at,
+            "last_seq": self.last_seq,
+            "path": [int(v) for v in self.ep.path],
+            "config": self.spec["config"],
+            "links": links,
+        }
+
+    def map_answer(self, npz: bool) -> Answer:
+        ep = self.ep
+        pts = self.world.query_points_mm
+        if npz:
+            buf = io.BytesIO()
+            np.savez_compressed(
+                buf,
+                query_points_mm=pts,
+                occupancy=ep.occ,
+                std=ep.std,
+                ei=ep.ei,
+                observed=ep.observed,
+                g=ep.g,
+            )
+            return Answer(200, buf.getvalue(), "application/x-npz")
+        doc = {
+            "id": self.id,
+            "iteration": ep.iteration,
+            "lattice_mm": float(self.world.lattice.spacing_mm),
+            "query_points_mm": pts.tolist(),
+            "occupancy": ep.occ.tolist(),
+            "std": ep.std.tolist(),
+            "ei": ep.ei.tolist(),
+            "observed": ep.observed.tolist(),
+        }
+        return Answer.json(200, doc)
+
+    def result(self) -> Answer:
+        """The trial record (the ``results.json`` trial format) of a finished session
+        with truth (detection and AUPRC need it)."""
+        if not self.has_truth:
+            return _error(409, "result", "a session without truth has no trial record")
+        if not self.ep.done:
+            return _error(409, "result", "the session is not done yet")
+        if self._result is None:
+            res = self.ep.result(method=self.method, seed=self.seed)
+            self._result = trial_record(res, 0)
+        return Answer.json(200, self._result)
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+
+
+def snap_reading(
+    scenario: Scenario, world: World, limits: Limits, reading: Reading, where: str
+) -> tuple[dict[str, Any], int]:
+    """Reported points → query-lattice ids (within the snap tolerance), labels."""
+    pts = np.asarray(reading.points_mm, dtype=np.float64).reshape(-1, 3)
+    if reading.labels is not None:
+        labels = np.asarray(reading.labels, dtype=bool)
+    elif reading.probabilities is not None:
+        labels = np.asarray(reading.probabilities, dtype=np.float64) >= 0.5
+    else:
+        labels = np.zeros(0, dtype=bool)
+    a = scenario.anatomy
+    outside = np.flatnonzero(np.any((pts < a.box_min_mm) | (pts > a.box_max_mm), axis=1))
+    if len(outside):
+        j = int(outside[0])
+        raise Rejected(
+            _error(
+                422,
+                f"{where}.points_mm.{j}",
+                f"point {[round(float(x), 3) for x in pts[j]]} is outside the anatomy "
+                f"box {a.box_min_mm.tolist()}..{a.box_max_mm.tolist()} "
+                f"({len(outside)} such points)",
+            )
+        )
+    lat = world.lattice
+    cell = np.rint((pts - lat.origin_mm) / lat.spacing_mm).astype(np.int64)
+    off = np.linalg.norm(pts - (lat.origin_mm + cell * lat.spacing_mm), axis=1)
+    far = np.flatnonzero(off > limits.snap_tolerance_mm)
+    if len(far):
+        j = int(far[0])
+        raise Rejected(
+            _error(
+                422,
+                f"{where}.points_mm.{j}",
+                f"not on the query lattice: {off[j]:.2f} mm from the nearest lattice "
+                f"point (tolerance {limits.snap_tolerance_mm:g} mm, "
+                "ANATOMAP_SESSION_SNAP_TOLERANCE_MM; GET /sessions/{id}/map lists it)",
+            )
+        )
+    shape = np.array(lat.ids.shape)
+    inside = np.all((cell >= 0) & (cell < shape), axis=1)
+    ids = np.full(len(pts), -1, dtype=np.int64)
+    c = cell[inside]
+    ids[inside] = lat.ids[c[:, 0], c[:, 1], c[:, 2]]
+    keep = ids >= 0
+    ids, labels = ids[keep], labels[keep]
+    # one observation per lattice point and pose (as the simulated sensor reports)
+    ids, first = np.unique(ids, return_index=True)
+    entry = {"ids": ids.tolist(), "labels": "".join("1" if b else "0" for b in labels[first])}
+    return entry, int((~keep).sum())
+
+
+def _ends_on_vertex(seg: Segment, n_visited: int) -> bool:
+    return n_visited in set(np.cumsum(seg.steps).tolist())
+
+
+def _decode(item: dict[str, Any] | None) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    if not item:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
+    ids = np.asarray(item.get("ids", []), dtype=np.int64)
+    labels = np.frombuffer(str(item.get("labels", "")).encode(), dtype=np.uint8) == ord("1")
+    return ids, labels
+
+
+def _answer_hash(doc: dict[str, Any]) -> str:
+    return hashlib.sha256(_dumps(doc)).hexdigest()
+
+
+# ----------------------------------------------------------------------------- lifecycle
+
+
+def normalise_start(spec: dict[str, Any], store: Path, limits: Limits) -> dict[str, Any]:
+    """Resolve the start vertex and snap the start reading (creation, before any file)."""
+    config = EpisodeConfig.from_dict(spec["config"])
+    if spec.get("scenario_id") is not None:
+        scenario = _stored_scenario(store, spec["scenario_id"])
+    else:
+        if config.stop.rule != "map":
+            raise ConfigError(
+                'config.stop.rule: a session without truth needs the "map" stop rule '
+                "(the detection target is unknown)"
+            )
+        scenario = inline_scenario(spec, config)
+    world = build_world(scenario, config)
+    n = world.graph.n
+    if spec.get("start_vertex") is not None:
+        if spec["start_vertex"] >= n:
+            raise ConfigError(f"start_vertex {spec['start_vertex']} is out of range (0..{n - 1})")
+    elif spec.get("start_position_mm") is not None:
+        dist, vertex = world.vertex_tree.query(np.asarray(spec["start_position_mm"]))
+        if dist > limits.deviation_tolerance_mm:
+            raise ConfigError(
+                f"start_position_mm: {dist:.1f} mm from the nearest workspace vertex "
+                f"(tolerance {limits.deviation_tolerance_mm:g} mm)"
+            )
+        spec["start_vertex"] = int(vertex)
+    else:
+        spec["start_vertex"] = start_vertex_for(scenario, int(spec["seed"]))
+    spec.pop("start_position_mm", None)
+    reading = spec.pop("start_reading", None)
+    if reading is not None:
+        spec["start_reading"], _ = snap_reading(
+            scenario, world, limits, Reading.model_validate(reading), "start_reading"
+        )
+    return spec
+
+
+def create_session(
+    root: Path, session_id: str, spec: dict[str, Any], store: Path, limits: Limits
+) -> LiveSession:
+    """Validate, write ``session.json`` atomically, open the episode (→ first segment)."""
+    spec = normalise_start(spec, store, limits)
+    spec["created_at"] = time.time()
+    files = SessionFiles(root / session_id)
+    files.dir.mkdir(parents=True, exist_ok=False)
+    try:
+        atomic_write_json(files.spec, spec)
+        session = LiveSession(session_id, files, spec, store, limits)
+    except BaseException:
+        import shutil
+
+        shutil.rmtree(files.dir, ignore_errors=True)
+        raise
+    _open_log(session, replay=False)
+    append_event(files.events, {"type": "state", "state": "active", **session.step_doc(None)})
+    if session.ep.done:
+        append_event(files.events, {"type": "state", "state": "done"})
+    return session
+
+
+def load_session(root: Path, session_id: str, store: Path, limits: Limits) -> LiveSession:
+    """Rebuild a session from its files: open it as created, replay the log."""
+    files = SessionFiles(root / session_id)
+    try:
+        spec = json.loads(files.spec.read_text())
+    except FileNotFoundError:
+        raise SessionMissing(f"no session {session_id!r}") from None
+    session = LiveSession(session_id, files, spec, store, limits)
+    _open_log(session, replay=True)
+    repair(files.observations)
+    try:
+        lines = files.observations.read_bytes().splitlines()
+    except FileNotFoundError:
+        lines = []
+    for line in lines:
+        entry = json.loads(line)
+        session.apply(entry["record"])
+        seq = int(entry["seq"])
+        doc = session.step_doc(seq, int(entry["record"].get("ignored", 0)))
+        if _answer_hash(doc) != entry.get("answer"):
+            raise ScenarioError(
+                f"session {session_id}: replaying seq {seq} gave a different answer than "
+                "the one logged (the scenario or the code changed since)"
+            )
+        session.answers[seq] = (entry["sha256"], _dumps(doc))
+        session.last_seq = seq
+    return session
+
+
+def _open_log(session: LiveSession, *, replay: bool) -> None:
+    log = McapLog(session.files.mcap)
+    log.start(
+        session.scenario,
+        {
+            "session_id": session.id,
+            "scenario_id": str(session.spec.get("scenario_id")),
+            "method": session.method,
+            "seed": str(session.seed),
+        },
+    )
+    session.log = log
+    for rec in session.ep.records:  # iterations closed while the session was opened
+        log.iteration(session.ep.view(rec))
+
+
+class SessionMissing(LookupError):
+    """No such session on disk."""
+
+
+def observe(session: LiveSession, raw: bytes) -> Answer:
+    """``POST /sessions/{id}/observations``: validate, apply, log durably, answer.
+
+    A ``seq`` already applied returns the answer it got then (409 if the body differs);
+    a lower one never applied is a 409. Nothing changes before the record is valid; the
+    log line is fsync'd before the answer leaves."""
+    sha = hashlib.sha256(raw).hexdigest()
+    try:
+        obs = ObservationIn.model_validate_json(raw)
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors()]
+        return Answer.json(422, validation_body(errors))
+    seq = obs.seq
+    if seq in session.answers:
+        known_sha, body = session.answers[seq]
+        if known_sha != sha:
+            return _error(409, "seq", f"seq {seq} was applied with a different body")
+        return Answer(200, body)
+    if session.last_seq is not None and seq <= session.last_seq:
+        return _error(409, "seq", f"seq {seq} is not after the last applied seq {session.last_seq}")
+    try:
+        record = session.normalise(obs)
+    except Rejected as rej:
+        return rej.answer
+    session.apply(record)
+    doc = session.step_doc(seq, record["ignored"])
+    entry = {
+        "seq": seq,
+        "sha256": sha,
+        "answer": _answer_hash(doc),
+        "record": record,
+        "t": time.time(),
+    }
+    line = (json.dumps(entry, separators=(",", ":")) + "\n").encode()
+    fd = os.open(session.files.observations, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    body = _dumps(doc)
+    session.answers[seq] = (sha, body)
+    session.last_seq = seq
+    return Answer(200, body)
+
+
+def after_observe(session: LiveSession) -> None:
+    """The work that can follow the answer: the SSE events."""
+    ep = session.ep
+    if ep.records:
+        rec = dataclasses.asdict(ep.records[-1])
+        append_event(session.files.events, {"type": "iteration", **_jsonable(rec)})
+    if ep.done:
+        append_event(
+            session.files.events, {"type": "state", "state": "done", "stop_reason": ep.stop_reason}
+        )
+
+
+def _jsonable(doc: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = json.loads(json.dumps(doc, default=_plain))
+    return out
