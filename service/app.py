@@ -8,6 +8,7 @@ the OpenAPI document and the docs page included — requires a bearer token, che
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -22,7 +23,8 @@ from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import install_error_handlers
 from anatomap.service.guard import RequestGuard
 from anatomap.service.jobstore import JobStore
-from anatomap.service.routers import health, jobs, scenarios
+from anatomap.service.routers import health, jobs, scenarios, sessions
+from anatomap.service.sessions_host import SessionHost
 from anatomap.service.settings import Settings
 from anatomap.service.timing import ServerTiming
 
@@ -31,7 +33,9 @@ __all__ = ["create_app"]
 DESCRIPTION = """Plan ultrasound-probe sensing paths over an organ surface to map tumors.
 
 Submit a sensing job (`POST /jobs`), follow it (`GET /jobs/{id}/events`, Server-Sent
-Events), fetch its result and its MCAP log (opens in Foxglove's 3D panel)."""
+Events), fetch its result and its MCAP log (opens in Foxglove's 3D panel). Or drive the
+planner from a robot, step by step: `POST /sessions`, then
+`POST /sessions/{id}/observations` with what the probe sensed → the next path segment."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -39,13 +43,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings.ensure_dirs()
     store = JobStore(settings.database)
     dispatcher = Dispatcher(settings, store)
+    session_host = SessionHost(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await dispatcher.start()
+        session_host.start()
         try:
             yield
         finally:
+            await asyncio.to_thread(session_host.stop)
             await dispatcher.stop()
 
     app = FastAPI(
@@ -61,6 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.job_store = store
     app.state.dispatcher = dispatcher
+    app.state.session_host = session_host
     install_error_handlers(app)
     app.add_middleware(ServerTiming)
     app.add_middleware(
@@ -69,6 +77,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_body_bytes=settings.max_body_bytes,
         routes=lambda: app.routes,
     )
+    base_openapi = app.openapi
+
+    def openapi_with_sessions() -> dict[str, Any]:
+        # The observation body is validated in the session process: add its schema.
+        return sessions.extend_openapi(base_openapi())
+
+    app.openapi = openapi_with_sessions  # type: ignore[method-assign]
     protected = [Depends(require_token)]
     unauthorized: dict[int | str, dict[str, Any]] = {
         401: {"description": "missing or wrong bearer token (when tokens are configured)"}
@@ -76,6 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(scenarios.router, dependencies=protected, responses=unauthorized)
     app.include_router(jobs.router, dependencies=protected, responses=unauthorized)
+    app.include_router(sessions.router, dependencies=protected, responses=unauthorized)
     # The web page (/ui/): its code is public (it shows only a token prompt without a
     # token); the data it fetches is behind the same token as the API.
     app.include_router(ui.pages)

@@ -270,6 +270,9 @@ class LiveSession:
         self.created_at = float(spec.get("created_at", time.time()))
         self._result: dict[str, Any] | None = None
         self.log: McapLog | None = None
+        #: Log iterations after the answer is sent (live requests), not before it.
+        self.defer_log = False
+        self._views: list[Any] = []
         start_reading = spec.get("start_reading")
         if start_reading is not None or not self.has_truth:
             ids, labels = _decode(start_reading)
@@ -369,8 +372,20 @@ class LiveSession:
         self._plan()
 
     def _log_iteration(self, rec: Any) -> None:
+        if self.log is None:
+            return
+        view = self.ep.view(rec)  # arrays the episode replaces, never changes in place
+        if self.defer_log:
+            self._views.append(view)
+        else:
+            self.log.iteration(view)
+
+    def flush_log(self) -> None:
+        """Write the iterations whose logging was deferred past the answer."""
+        views, self._views = self._views, []
         if self.log is not None:
-            self.log.iteration(self.ep.view(rec))
+            for view in views:
+                self.log.iteration(view)
 
     # -------------------------------------------------------------- requests
 
@@ -585,6 +600,7 @@ class LiveSession:
         return Answer.json(200, self._result)
 
     def close(self) -> None:
+        self.flush_log()
         if self.log is not None:
             self.log.close()
             self.log = None
@@ -793,7 +809,11 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
         record = session.normalise(obs)
     except Rejected as rej:
         return rej.answer
-    session.apply(record)
+    session.defer_log = True
+    try:
+        session.apply(record)
+    finally:
+        session.defer_log = False
     doc = session.step_doc(seq, record["ignored"])
     entry = {
         "seq": seq,
@@ -816,7 +836,8 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
 
 
 def after_observe(session: LiveSession) -> None:
-    """The work that can follow the answer: the SSE events."""
+    """The work that can follow the answer: the MCAP log and the SSE events."""
+    session.flush_log()
     ep = session.ep
     if ep.records:
         rec = dataclasses.asdict(ep.records[-1])

@@ -135,6 +135,46 @@ class Settings(BaseSettings):
     poll_interval_s: float = Field(
         default=0.1, gt=0, description="How often SSE and MCAP tails poll."
     )
+    # Planning sessions (/sessions; see anatomap.service.sessions_host).
+    session_processes: int = Field(
+        default=1,
+        gt=0,
+        le=64,
+        description="Session processes; sessions are sharded over them by id and each "
+        "answers one step at a time (off the event loop).",
+    )
+    session_max_live: int = Field(
+        default=8,
+        gt=0,
+        description="Sessions each session process keeps in memory (least recently used "
+        "evicted first; an evicted session is rebuilt by replaying its log).",
+    )
+    session_max_count: int = Field(
+        default=1000, gt=0, description="Sessions kept on disk; creating more is refused (429)."
+    )
+    session_max_points: int = Field(
+        default=200_000, gt=0, description="Sensed points in one observation (422 beyond)."
+    )
+    session_max_poses: int = Field(
+        default=2000, gt=0, description="Visited poses in one observation (422 beyond)."
+    )
+    session_snap_tolerance_mm: float = Field(
+        default=0.5,
+        gt=0,
+        description="How far a reported point may lie from its query-lattice point (mm).",
+    )
+    session_deviation_tolerance_mm: float = Field(
+        default=10.0,
+        gt=0,
+        description="How far a reported probe position may lie from the nearest workspace "
+        "vertex (mm).",
+    )
+    session_timeout_s: float = Field(
+        default=300.0,
+        gt=0,
+        description="Longest one session request may take (a rebuild by replay included); "
+        "past it the session process is restarted and the request answered 503.",
+    )
 
     @property
     def scenario_store(self) -> Path:
@@ -147,6 +187,10 @@ class Settings(BaseSettings):
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
+
+    @property
+    def sessions_dir(self) -> Path:
+        return self.data_dir / "sessions"
 
     @property
     def uploads_dir(self) -> Path:
@@ -183,6 +227,12 @@ class Settings(BaseSettings):
         return tuple(t.strip() for t in self.api_tokens.split(",") if t.strip())
 
     def ensure_dirs(self) -> None:
-        for d in (self.data_dir, self.scenario_store, self.jobs_dir, self.uploads_dir):
+        for d in (
+            self.data_dir,
+            self.scenario_store,
+            self.jobs_dir,
+            self.uploads_dir,
+            self.sessions_dir,
+        ):
             d.mkdir(parents=True, exist_ok=True)
         self.database.parent.mkdir(parents=True, exist_ok=True)
