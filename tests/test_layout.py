@@ -27,7 +27,13 @@ SETUPTOOLS = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8")
 ]
 PACKAGES: list[str] = SETUPTOOLS["packages"]
 PACKAGE_DIR: dict[str, str] = SETUPTOOLS["package-dir"]
-ROOTS = ("anatomap.planner", "anatomap.pipeline", "anatomap.service", "anatomap.cli")
+ROOTS = (
+    "anatomap.planner",
+    "anatomap.pipeline",
+    "anatomap.service",
+    "anatomap.cli",
+    "anatomap.client",
+)
 BARE = tuple(root.removeprefix("anatomap.") for root in ROOTS)
 REINSTALL = "reinstall: .venv/bin/pip install -e '.[dev]' --config-settings editable_mode=strict"
 
