@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "anatomap.cli.commands.scenarios",
     "anatomap.cli.commands.phantoms",
     "anatomap.cli.commands.demo",
+    "anatomap.cli.commands.robot_sim",
 ]
 
 

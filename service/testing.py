@@ -59,8 +59,9 @@ class Server:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout_s: float = 60.0) -> Server:
-        self.port = free_port()
+    def start(self, timeout_s: float = 60.0, *, port: int | None = None) -> Server:
+        """Start on a free port, or on ``port`` (e.g. the same one again after a crash)."""
+        self.port = port or free_port()
         env = {**os.environ, "PYTHONPATH": str(REPO), **self.env}
         env.setdefault("ANATOMAP_WORKERS", "2")
         self.data_dir.mkdir(parents=True, exist_ok=True)
