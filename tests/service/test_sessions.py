@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -11,6 +12,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from mcap.exceptions import EndOfFile
 from mcap.stream_reader import StreamReader
 
 from anatomap.cli.entrypoint import main as cli_main
@@ -128,12 +130,15 @@ def test_session_api_end_to_end(make_server) -> None:
         assert log.status_code == 200
         topics: dict[str, int] = {}
         channels: dict[int, str] = {}
-        for record in StreamReader(io.BytesIO(log.content), skip_magic=False).records:
-            name = type(record).__name__
-            if name == "Channel":
-                channels[record.id] = record.topic
-            elif name == "Message":
-                topics[channels[record.channel_id]] = topics.get(channels[record.channel_id], 0) + 1
+        records = StreamReader(io.BytesIO(log.content), skip_magic=False).records
+        with contextlib.suppress(EndOfFile):  # an open log has no summary section yet
+            for record in records:
+                name = type(record).__name__
+                if name == "Channel":
+                    channels[record.id] = record.topic
+                elif name == "Message":
+                    topic = channels[record.channel_id]
+                    topics[topic] = topics.get(topic, 0) + 1
         assert set(channels.values()) == set(TOPICS)
         assert topics["/metrics"] == len(ref.records)
         # delete: gone, its stream ended
@@ -162,6 +167,8 @@ def _malformed(world: Any, seg: dict[str, Any]) -> list[tuple[str, Any, int, str
         poses = [dict(p0, **change), *good["poses"][1:]]
         return {**good, "poses": poses}
 
+    empty = [{"index": k, "points_mm": []} for k in range(len(good["poses"]) + 1)]
+    reps = 60_000 // len(p0["points_mm"]) + 1  # beyond ANATOMAP_SESSION_MAX_POINTS
     nan_point = [[float("nan"), 0.0, 0.0], *p0["points_mm"][1:]]
     outside = [[float(box_max[0]) + 50.0, 0.0, 0.0], *p0["points_mm"][1:]]
     off = [[p0["points_mm"][0][0] + 1.7, *p0["points_mm"][0][1:]], *p0["points_mm"][1:]]
@@ -190,10 +197,10 @@ def _malformed(world: Any, seg: dict[str, Any]) -> list[tuple[str, Any, int, str
             "poses.0",
         ),  # fmt: skip
         ("poses out of order", {**good, "poses": good["poses"][::-1]}, 422, "poses.0.index"),
-        ("too many poses", {**good, "poses": good["poses"] * 50}, 422, "poses"),
+        ("more poses than the segment", {**good, "poses": empty}, 422, "poses"),
         (
             "too many points",
-            with_pose0(points_mm=p0["points_mm"] * 400, labels=p0["labels"] * 400),
+            with_pose0(points_mm=p0["points_mm"] * reps, labels=p0["labels"] * reps),
             422,
             "poses",
         ),  # fmt: skip
@@ -214,7 +221,9 @@ def _malformed(world: Any, seg: dict[str, Any]) -> list[tuple[str, Any, int, str
 
 
 def test_malformed_observations_are_refused_and_change_nothing(make_server) -> None:
-    server = make_server(ANATOMAP_SESSION_MAX_POINTS="60000", ANATOMAP_SESSION_MAX_POSES="200")
+    server = make_server(
+        ANATOMAP_SESSION_MAX_POINTS="60000", ANATOMAP_MAX_BODY_BYTES=str(16 * 1024 * 1024)
+    )
     scn = load_scenario(scenario_dir(server.data_dir / "scenarios", "tiny-0-0"))
     world = build_world(scn, tiny_config())
     with server.client() as c:
