@@ -123,6 +123,8 @@ class AnatomapClient:
         self.max_backoff_s = max_backoff_s
         #: Server-side time of the last answer (ms, from ``Server-Timing``), or None.
         self.last_server_ms: float | None = None
+        #: The session process's time on the last session request (ms), or None.
+        self.last_process_ms: float | None = None
 
     def __enter__(self) -> AnatomapClient:
         return self
@@ -156,6 +158,8 @@ class AnatomapClient:
                     pass
                 else:
                     self.last_server_ms = _server_ms(resp)
+                    process = resp.headers.get("x-session-process-ms")
+                    self.last_process_ms = _float(process) if process else None
                     if resp.status_code >= 400:
                         raise _error(resp)
                     return resp
@@ -367,6 +371,13 @@ class Session:
 
     def delete(self) -> None:
         self.client.request("DELETE", f"/sessions/{self.id}")
+
+
+def _float(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
 
 
 def _server_ms(resp: httpx.Response) -> float | None:

@@ -33,7 +33,6 @@ import copy
 import dataclasses
 import hashlib
 import io
-import itertools
 import json
 import math
 import os
@@ -320,6 +319,17 @@ class LiveSession:
         res = self.truth_world.sense(apex[None], axis[None], undetected)
         return res.tumor_hits[0]
 
+    def _truth_hits_along(self, seg: Segment, n: int) -> list[NDArray[np.int64]]:
+        """The reachable tumor points inside the cone of each of the segment's first
+        ``n`` poses (the truth's detections, computed as the simulated sensor does)."""
+        if not self.has_truth:
+            return [np.zeros(0, dtype=np.int64)] * n
+        tw = self.truth_world
+        apexes, axes, _ = seg.poses(tw)
+        reach = np.flatnonzero(tw.tumor_reachable)
+        pts = tw.tumor_points_mm[reach]
+        return [reach[tw.cone.contains(apexes[k], axes[k], pts)] for k in range(n)]
+
     def ep_detected(self) -> NDArray[np.bool_]:
         ep = getattr(self, "ep", None)
         if ep is None:
@@ -335,20 +345,13 @@ class LiveSession:
         else:
             readings: list[SensingResult] = []
             detected = ep.detected.copy()
-            poses = []
-            for (u, v), n in zip(itertools.pairwise(seg.vertices), seg.steps, strict=True):
-                ep_poses = self.truth_world.edge_poses(u, v, n) if self.has_truth else None
-                for j in range(n):
-                    poses.append((ep_poses, j))
+            hits_at = self._truth_hits_along(seg, len(record["poses"]))
             for k, item in enumerate(record["poses"]):
                 ids, labels = _decode(item)
                 self._set_labels(ids, labels)
-                hits = np.zeros(0, dtype=np.int64)
-                edge_poses, j = poses[k]
-                if edge_poses is not None:
-                    hits = edge_poses.tumor_ids[j]
-                    hits = hits[~detected[hits]]
-                    detected[hits] = True
+                hits = hits_at[k]
+                hits = hits[~detected[hits]]
+                detected[hits] = True
                 readings.append(SensingResult(observed=ids, tumor_hits=[hits]))
             deviation = None
             dev = record.get("deviation")

@@ -58,8 +58,8 @@ def test_robot_sim_through_a_server_equals_evaluate(make_server, tmp_path: Path)
     store = server.data_dir / "scenarios"
     out = tmp_path / "eval"
     common = ["--methods", "ours", "--no-figures", "--no-progress", "--workers", "1"]
-    assert cli_main(["evaluate", "--store", str(store), "--starts", "1", "--out", str(out)]
-                    + common + SET_TINY) == 0  # fmt: skip
+    evaluate = ["evaluate", "--store", str(store), "--starts", "1", "--out", str(out)]
+    assert cli_main([*evaluate, *common, *SET_TINY]) == 0
     trial = json.loads((out / "results.json").read_text())["trials"][0]
     trial_out = tmp_path / "trial.json"
     args = ["robot-sim", "--server", server.url, "--store", str(store), "--scenario"]
@@ -189,13 +189,13 @@ def _malformed(world: Any, seg: dict[str, Any]) -> list[tuple[str, Any, int, str
             with_pose0(labels=None, probabilities=[1.5] * len(p0["labels"])),
             422,
             "poses.0.probabilities.0",
-        ),  # fmt: skip
+        ),
         (
             "labels and probabilities",
             with_pose0(probabilities=[0.0] * len(p0["labels"])),
             422,
             "poses.0",
-        ),  # fmt: skip
+        ),
         ("poses out of order", {**good, "poses": good["poses"][::-1]}, 422, "poses.0.index"),
         ("more poses than the segment", {**good, "poses": empty}, 422, "poses"),
         (
@@ -203,7 +203,7 @@ def _malformed(world: Any, seg: dict[str, Any]) -> list[tuple[str, Any, int, str
             with_pose0(points_mm=p0["points_mm"] * reps, labels=p0["labels"] * reps),
             422,
             "poses",
-        ),  # fmt: skip
+        ),
         ("unknown key", {**good, "speed": 3}, 422, "speed"),
         ("seq missing", {k: v for k, v in good.items() if k != "seq"}, 422, "seq"),
         ("seq a string", {**good, "seq": "1"}, 422, "seq"),
@@ -214,7 +214,7 @@ def _malformed(world: Any, seg: dict[str, Any]) -> list[tuple[str, Any, int, str
             {**good, "deviation": {"position_mm": [900.0, 900.0, 900.0]}},
             422,
             "deviation.position_mm",
-        ),  # fmt: skip
+        ),
         ("not JSON", b"{'seq': 0", 422, "body"),
         ("stale segment", {**good, "segment": seg["iteration"] + 5}, 409, "segment"),
     ]
@@ -272,7 +272,7 @@ def test_create_validation(make_server) -> None:
                 },
                 422,
                 None,
-            ),  # fmt: skip
+            ),
         ]
         for change, status, field in cases:
             body = {"scenario_id": "tiny-0-0", "config": TINY_CONFIG, **change}
@@ -302,8 +302,9 @@ def test_deviation_and_inline_workspace(make_server) -> None:
             "position_mm": target.tolist(),
             **{k: there[k] for k in ("points_mm", "labels")},
         }
-        step = s.observe([{k: p[k] for k in ("points_mm", "labels")} for p in poses],
-                         deviation=deviation)  # fmt: skip
+        step = s.observe(
+            [{k: p[k] for k in ("points_mm", "labels")} for p in poses], deviation=deviation
+        )
         assert step.segment is not None and step.segment.vertices[0] == 300
         state = s.state()
         assert state["path"][-1] == 300

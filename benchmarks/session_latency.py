@@ -1,0 +1,213 @@
+"""Session step latency: observation → next segment, at paper scale, through a real server.
+
+A server (``anatomap serve``, 127.0.0.1) on a store holding a paper-scale synthetic
+layout; N concurrent sessions, each driven like ``anatomap robot-sim``: the client senses
+every pose of the segment against the truth (client side, not timed) and posts the points
+with their labels. Per observation it records
+
+- ``server_ms``: the ``Server-Timing: app;dur`` of the answer (request in → answer out,
+  the wait for the session process included);
+- ``process_ms``: the session process's own time (``X-Session-Process-Ms``: parsing and
+  validation of the body, snapping, the planning step, the fsync'd log line);
+- ``client_ms``: the client's round trip (serialising the body, HTTP, parsing the answer).
+
+``--mode simulate`` posts ``simulate: true`` instead (no points in the body: the step
+alone). Prints p50/p99 per run with the load average beside them, and a JSON last line.
+
+    python benchmarks/session_latency.py --sessions 1 10 --steps 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from anatomap.client import AnatomapClient, reading
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.scenario import save_scenario
+from anatomap.planner.scenario.synthetic import make_synthetic
+from anatomap.planner.sensing.world import build_world
+from anatomap.service.testing import Server
+
+
+def _load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def _sensor(scenario: Any, config: EpisodeConfig) -> Any:
+    world = build_world(scenario, config)
+
+    def sense(apexes: Any, axes: Any) -> list[dict[str, Any]]:
+        apexes = np.asarray(apexes, dtype=np.float64).reshape(-1, 3)
+        axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+        pose, ids = world.lattice.cone_points(world.cone, apexes, axes)
+        bounds = np.searchsorted(pose, np.arange(len(apexes) + 1))
+        return [
+            reading(
+                world.query_points_mm[ids[bounds[k] : bounds[k + 1]]].tolist(),
+                world.query_labels[ids[bounds[k] : bounds[k + 1]]].tolist(),
+            )
+            for k in range(len(apexes))
+        ]
+
+    return world, sense
+
+
+def _drive(
+    url: str,
+    scenario: Any,
+    method: str,
+    start: int,
+    steps: int,
+    mode: str,
+    sense: Any,
+    world: Any,
+    out: list[dict[str, float]],
+    barrier: threading.Barrier,
+) -> None:
+    with AnatomapClient(url, timeout_s=300) as api:
+        first = sense(world.positions_mm[start], world.normals[start])[0]
+        session = api.create_session(
+            scenario.id, method=method, start_vertex=start, start_reading=first
+        )
+        barrier.wait()
+        for _ in range(steps):
+            if session.done:
+                break
+            seg = session.segment
+            poses = [] if mode == "simulate" else sense(seg.positions_mm, seg.axes)
+            t0 = time.perf_counter()
+            if mode == "simulate":
+                session.simulate()
+            else:
+                session.observe(poses)
+            client_ms = (time.perf_counter() - t0) * 1e3
+            resp_ms = api.last_server_ms or float("nan")
+            out.append(
+                {
+                    "client_ms": client_ms,
+                    "server_ms": resp_ms,
+                    "process_ms": api.last_process_ms or float("nan"),
+                    "points": float(sum(len(p["points_mm"]) for p in poses)),
+                }
+            )
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sessions", type=int, nargs="+", default=[1, 10])
+    p.add_argument("--steps", type=int, default=30, help="observations per session")
+    p.add_argument("--method", default="ours")
+    p.add_argument("--mode", choices=["reported", "simulate"], default="reported")
+    p.add_argument("--layout", type=int, default=0)
+    args = p.parse_args(argv)
+
+    config = EpisodeConfig()
+    scenario = make_synthetic(args.layout, seed=0)
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data"
+        save_scenario(scenario, data / "scenarios")
+        world, sense = _sensor(scenario, config)
+        server = Server(data, ANATOMAP_WORKERS="1", ANATOMAP_SESSION_MAX_LIVE="16").start()
+        try:
+            # one warm-up session (world build, numba's cached code)
+            warm: list[dict[str, float]] = []
+            _drive(
+                server.url,
+                scenario,
+                args.method,
+                0,
+                2,
+                args.mode,
+                sense,
+                world,
+                warm,
+                threading.Barrier(1),
+            )
+            rng = np.random.default_rng(7)
+            for n in args.sessions:
+                starts = rng.integers(world.graph.n, size=n)
+                samples: list[list[dict[str, float]]] = [[] for _ in range(n)]
+                barrier = threading.Barrier(n)
+                load_before = _load()
+                threads = [
+                    threading.Thread(
+                        target=_drive,
+                        args=(
+                            server.url,
+                            scenario,
+                            args.method,
+                            int(starts[i]),
+                            args.steps,
+                            args.mode,
+                            sense,
+                            world,
+                            samples[i],
+                            barrier,
+                        ),
+                    )
+                    for i in range(n)
+                ]
+                t0 = time.perf_counter()
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    t.join()
+                wall = time.perf_counter() - t0
+                flat = [s for per in samples for s in per]
+                run = {
+                    "sessions": n,
+                    "observations": len(flat),
+                    "server_ms_p50": _pct([s["server_ms"] for s in flat], 50),
+                    "server_ms_p99": _pct([s["server_ms"] for s in flat], 99),
+                    "process_ms_p50": _pct([s["process_ms"] for s in flat], 50),
+                    "process_ms_p99": _pct([s["process_ms"] for s in flat], 99),
+                    "client_ms_p50": _pct([s["client_ms"] for s in flat], 50),
+                    "client_ms_p99": _pct([s["client_ms"] for s in flat], 99),
+                    "points_per_observation": _pct([s["points"] for s in flat], 50),
+                    "wall_s": wall,
+                    "load_before": load_before,
+                    "load_after": _load(),
+                }
+                runs.append(run)
+                print(
+                    f"{n:3d} session(s), {len(flat)} observations ({args.mode}, "
+                    f"{run['points_per_observation']:.0f} points each): server p50 "
+                    f"{run['server_ms_p50']:.1f} ms p99 {run['server_ms_p99']:.1f} ms (process "
+                    f"p50 {run['process_ms_p50']:.1f} p99 {run['process_ms_p99']:.1f}); client "
+                    f"p50 {run['client_ms_p50']:.1f} ms p99 {run['client_ms_p99']:.1f} ms; "
+                    f"load {load_before} -> {run['load_after']}",
+                    flush=True,
+                )
+        finally:
+            server.stop()
+    doc = {
+        "benchmark": "session_latency",
+        "method": args.method,
+        "mode": args.mode,
+        "scenario": scenario.id,
+        "vertices": int(world.graph.n),
+        "lattice_points": len(world.query_points_mm),
+        "cpus": os.cpu_count(),
+        "runs": runs,
+    }
+    print(json.dumps(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
