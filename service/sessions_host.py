@@ -178,9 +178,9 @@ class SessionHost:
         self.procs = [_Proc(i, settings) for i in range(settings.session_processes)]
 
     def start(self) -> None:
-        for p in self.procs:
-            if p.proc is None:
-                p.spawn()
+        """Nothing to do yet: a session process starts with the first request on its
+        shard (a server that never sees a session never pays for one), warms up (imports,
+        numba's cached code, a tiny episode) and then answers."""
 
     def stop(self) -> None:
         for p in self.procs:

@@ -200,3 +200,4 @@ class SessionPublic(_Strict):
     path: list[int]
     config: dict[str, Any]
     links: dict[str, str]
+    ignored_points: int = 0
