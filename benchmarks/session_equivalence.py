@@ -38,7 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--phantoms", type=int, default=2)
     p.add_argument("--starts", type=int, default=2)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--work", default=None, help="keep the store and results here")
+    p.add_argument(
+        "--work", default=None, help="keep the store and results here (reused when present)"
+    )
     args = p.parse_args(argv)
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         store = data / "scenarios"
         for layout in range(args.layouts):
             save_scenario(make_synthetic(layout, seed=0), store)
-        if args.phantoms:
+        if args.phantoms and not (work / "phantoms").is_dir():
             ph = work / "phantoms"
             cli_main(
                 [
@@ -64,27 +66,31 @@ def main(argv: list[str] | None = None) -> int:
             )
             cli_main(["ingest", str(ph), "--store", str(store), "--workers", "1", "--no-progress"])
         out = work / "eval"
-        status = cli_main(
-            [
-                "evaluate",
-                "--store",
-                str(store),
-                "--starts",
-                str(args.starts),
-                "--methods",
-                args.methods,
-                "--out",
-                str(out),
-                "--no-figures",
-                "--no-progress",
-                "--workers",
-                str(args.workers),
-            ]
+        status = (
+            0
+            if (out / "results.json").is_file()
+            else cli_main(
+                [
+                    "evaluate",
+                    "--store",
+                    str(store),
+                    "--starts",
+                    str(args.starts),
+                    "--methods",
+                    args.methods,
+                    "--out",
+                    str(out),
+                    "--no-figures",
+                    "--no-progress",
+                    "--workers",
+                    str(args.workers),
+                ]
+            )
         )
         if status:
             return status
         doc = json.loads((out / "results.json").read_text())
-        config = EpisodeConfig.from_dict(doc["config"])
+        config = EpisodeConfig.from_dict(doc["config"]["episode"])
         trials = doc["trials"]
         server = Server(data, ANATOMAP_WORKERS="1").start()
         rows, bad = [], 0

@@ -11,7 +11,8 @@ with their labels. Per observation it records
   validation of the body, snapping, the planning step, the fsync'd log line);
 - ``client_ms``: the client's round trip (serialising the body, HTTP, parsing the answer).
 
-``--mode simulate`` posts ``simulate: true`` instead (no points in the body: the step
+``--mode ids`` reports the sensed points by their query-lattice ids (a body about 4×
+smaller), ``--mode simulate`` posts ``simulate: true`` (no points in the body: the step
 alone). Prints p50/p99 per run with the load average beside them, and a JSON last line.
 
     python benchmarks/session_latency.py --sessions 1 10 --steps 30
@@ -43,7 +44,7 @@ def _load() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def _sensor(scenario: Any, config: EpisodeConfig) -> Any:
+def _sensor(scenario: Any, config: EpisodeConfig, ids_only: bool) -> Any:
     world = build_world(scenario, config)
 
     def sense(apexes: Any, axes: Any) -> list[dict[str, Any]]:
@@ -51,13 +52,15 @@ def _sensor(scenario: Any, config: EpisodeConfig) -> Any:
         axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
         pose, ids = world.lattice.cone_points(world.cone, apexes, axes)
         bounds = np.searchsorted(pose, np.arange(len(apexes) + 1))
-        return [
-            reading(
-                world.query_points_mm[ids[bounds[k] : bounds[k + 1]]].tolist(),
-                world.query_labels[ids[bounds[k] : bounds[k + 1]]].tolist(),
-            )
-            for k in range(len(apexes))
-        ]
+        out = []
+        for k in range(len(apexes)):
+            got = ids[bounds[k] : bounds[k + 1]]
+            labels = world.query_labels[got].tolist()
+            if ids_only:
+                out.append(reading(lattice_ids=got.tolist(), labels=labels))
+            else:
+                out.append(reading(world.query_points_mm[got].tolist(), labels))
+        return out
 
     return world, sense
 
@@ -97,7 +100,9 @@ def _drive(
                     "client_ms": client_ms,
                     "server_ms": resp_ms,
                     "process_ms": api.last_process_ms or float("nan"),
-                    "points": float(sum(len(p["points_mm"]) for p in poses)),
+                    "points": float(
+                        sum(len(p.get("points_mm") or p.get("lattice_ids") or ()) for p in poses)
+                    ),
                 }
             )
 
@@ -111,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sessions", type=int, nargs="+", default=[1, 10])
     p.add_argument("--steps", type=int, default=30, help="observations per session")
     p.add_argument("--method", default="ours")
-    p.add_argument("--mode", choices=["reported", "simulate"], default="reported")
+    p.add_argument("--mode", choices=["reported", "ids", "simulate"], default="reported")
     p.add_argument("--layout", type=int, default=0)
     args = p.parse_args(argv)
 
@@ -121,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
         save_scenario(scenario, data / "scenarios")
-        world, sense = _sensor(scenario, config)
+        world, sense = _sensor(scenario, config, args.mode == "ids")
         server = Server(data, ANATOMAP_WORKERS="1", ANATOMAP_SESSION_MAX_LIVE="16").start()
         try:
             # one warm-up session (world build, numba's cached code)

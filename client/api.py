@@ -87,12 +87,19 @@ class Step:
 
 
 def reading(
-    points_mm: Sequence[Sequence[float]],
+    points_mm: Sequence[Sequence[float]] = (),
     labels: Sequence[bool] | None = None,
     probabilities: Sequence[float] | None = None,
+    *,
+    lattice_ids: Sequence[int] | None = None,
 ) -> dict[str, Any]:
-    """One pose's reading as the API takes it."""
-    out: dict[str, Any] = {"points_mm": [[float(x) for x in p] for p in points_mm]}
+    """One pose's reading as the API takes it: world points (mm) or, compactly, their
+    query-lattice ids, each with a label or a tumor probability."""
+    out: dict[str, Any] = {}
+    if lattice_ids is not None:
+        out["lattice_ids"] = [int(i) for i in lattice_ids]
+    else:
+        out["points_mm"] = [[float(x) for x in p] for p in points_mm]
     if labels is not None:
         out["labels"] = [bool(b) for b in labels]
     if probabilities is not None:

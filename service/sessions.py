@@ -439,8 +439,8 @@ class LiveSession:
                     "ANATOMAP_SESSION_MAX_POSES)",
                 )
             )
-        total = sum(len(p.points_mm) for p in obs.poses)
-        total += len(obs.deviation.points_mm) if obs.deviation is not None else 0
+        total = sum(_n_points(p) for p in obs.poses)
+        total += _n_points(obs.deviation) if obs.deviation is not None else 0
         if total > lim.max_points:
             raise Rejected(
                 _error(
@@ -484,7 +484,7 @@ class LiveSession:
                     )
                 )
             entry: dict[str, Any] = {"vertex": int(vertex), "position_mm": position.tolist()}
-            if dev is not None and (dev.points_mm or dev.labels is not None):
+            if dev is not None and (_n_points(dev) or dev.labels is not None):
                 entry.update(self._snap(dev, "deviation"))
             record["deviation"] = entry
         return record
@@ -613,13 +613,29 @@ def snap_reading(
     scenario: Scenario, world: World, limits: Limits, reading: Reading, where: str
 ) -> tuple[dict[str, Any], int]:
     """Reported points → query-lattice ids (within the snap tolerance), labels."""
-    pts = np.asarray(reading.points_mm, dtype=np.float64).reshape(-1, 3)
     if reading.labels is not None:
         labels = np.asarray(reading.labels, dtype=bool)
     elif reading.probabilities is not None:
         labels = np.asarray(reading.probabilities, dtype=np.float64) >= 0.5
     else:
         labels = np.zeros(0, dtype=bool)
+    if reading.lattice_ids is not None:
+        ids = np.asarray(reading.lattice_ids, dtype=np.int64)
+        n_query = len(world.query_points_mm)
+        bad = np.flatnonzero(ids >= n_query)
+        if len(bad):
+            j = int(bad[0])
+            raise Rejected(
+                _error(
+                    422,
+                    f"{where}.lattice_ids.{j}",
+                    f"{int(ids[j])} is not a query-lattice id (0..{n_query - 1})",
+                )
+            )
+        ids, first = np.unique(ids, return_index=True)
+        entry = {"ids": ids.tolist(), "labels": "".join("1" if b else "0" for b in labels[first])}
+        return entry, 0
+    pts = np.asarray(reading.points_mm, dtype=np.float64).reshape(-1, 3)
     a = scenario.anatomy
     outside = np.flatnonzero(np.any((pts < a.box_min_mm) | (pts > a.box_max_mm), axis=1))
     if len(outside):
@@ -659,6 +675,10 @@ def snap_reading(
     ids, first = np.unique(ids, return_index=True)
     entry = {"ids": ids.tolist(), "labels": "".join("1" if b else "0" for b in labels[first])}
     return entry, int((~keep).sum())
+
+
+def _n_points(reading: Reading) -> int:
+    return len(reading.points_mm) + len(reading.lattice_ids or ())
 
 
 def _ends_on_vertex(seg: Segment, n_visited: int) -> bool:

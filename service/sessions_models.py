@@ -49,6 +49,11 @@ class Reading(_Strict):
     refused; a lattice point outside the mapped tissue is counted and ignored."""
 
     points_mm: list[Vec3] = Field(default_factory=list)
+    lattice_ids: list[Annotated[int, Field(ge=0, le=100_000_000)]] | None = Field(
+        None,
+        description="Instead of points_mm: the query-lattice ids of the points sensed "
+        "(the order of GET /sessions/{id}/map's query_points_mm); a compact report.",
+    )
     labels: list[bool] | None = None
     probabilities: list[Probability] | None = None
 
@@ -56,15 +61,17 @@ class Reading(_Strict):
     def _one_per_point(self) -> Reading:
         if self.labels is not None and self.probabilities is not None:
             raise ValueError("give labels or probabilities, not both")
+        if self.lattice_ids is not None and self.points_mm:
+            raise ValueError("give points_mm or lattice_ids, not both")
+        where = "points_mm" if self.lattice_ids is None else "lattice_ids"
+        n = len(self.points_mm) if self.lattice_ids is None else len(self.lattice_ids)
         values = self.labels if self.labels is not None else self.probabilities
         if values is None:
-            if self.points_mm:
-                raise ValueError("points_mm needs labels or probabilities (one per point)")
-        elif len(values) != len(self.points_mm):
+            if n:
+                raise ValueError(f"{where} needs labels or probabilities (one per point)")
+        elif len(values) != n:
             which = "labels" if self.labels is not None else "probabilities"
-            raise ValueError(
-                f"{which} has {len(values)} entries for {len(self.points_mm)} points_mm"
-            )
+            raise ValueError(f"{which} has {len(values)} entries for {n} {where}")
         return self
 
 

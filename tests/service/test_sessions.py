@@ -205,6 +205,18 @@ def _malformed(world: Any, seg: dict[str, Any]) -> list[tuple[str, Any, int, str
             "poses",
         ),
         ("unknown key", {**good, "speed": 3}, 422, "speed"),
+        (
+            "lattice id out of range",
+            with_pose0(points_mm=[], lattice_ids=[10**7], labels=[True]),
+            422,
+            "poses.0.lattice_ids.0",
+        ),
+        (
+            "points and lattice ids",
+            with_pose0(lattice_ids=[0] * len(p0["labels"])),
+            422,
+            "poses.0",
+        ),
         ("seq missing", {k: v for k, v in good.items() if k != "seq"}, 422, "seq"),
         ("seq a string", {**good, "seq": "1"}, 422, "seq"),
         ("nothing reported", {"seq": 0}, 422, "poses"),
