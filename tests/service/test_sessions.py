@@ -257,9 +257,14 @@ def test_malformed_observations_are_refused_and_change_nothing(make_server) -> N
             if status == 422:
                 assert any(e["field"].startswith(field) for e in doc["errors"]), (case, doc)
             assert c.get(f"/sessions/{a['id']}").json() == before, case
-        # a valid report now gives what the untouched twin gives
+        # a valid report now gives what the untouched twin gives (the twin reports the
+        # same points by their lattice ids)
         got_a = c.post(f"/sessions/{a['id']}/observations", json=_valid(world, seg, 0)).json()
-        got_b = c.post(f"/sessions/{b['id']}/observations", json=_valid(world, seg, 0)).json()
+        by_id = _valid(world, seg, 0)
+        index = {tuple(q): i for i, q in enumerate(world.query_points_mm.tolist())}
+        for pose in by_id["poses"]:
+            pose["lattice_ids"] = [index[tuple(q)] for q in pose.pop("points_mm")]
+        got_b = c.post(f"/sessions/{b['id']}/observations", json=by_id).json()
         got_a.pop("id"), got_b.pop("id")
         assert got_a == got_b and got_a["segment"]["iteration"] == seg["iteration"] + 1
 
