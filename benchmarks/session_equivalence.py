@@ -92,8 +92,11 @@ def main(argv: list[str] | None = None) -> int:
         doc = json.loads((out / "results.json").read_text())
         config = EpisodeConfig.from_dict(doc["config"]["episode"])
         trials = doc["trials"]
-        server = Server(data, ANATOMAP_WORKERS="1").start()
-        rows, bad = [], 0
+        # a long segment reported as world points can exceed the default 1 MiB body
+        server = Server(
+            data, ANATOMAP_WORKERS="1", ANATOMAP_MAX_BODY_BYTES=str(16 * 1024 * 1024)
+        ).start()
+        rows, bad, biggest = [], 0, 0
         try:
             with AnatomapClient(server.url, timeout_s=600) as api:
                 scenarios = {}
@@ -141,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                         flush=True,
                     )
                     session.delete()
+                    biggest = max(biggest, figures.get("max_body_bytes", 0))
         finally:
             server.stop()
     summary = {
@@ -148,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         "trials": len(rows),
         "mismatches": bad,
         "max_rel_diff": max((r["rel_diff"] for r in rows), default=0.0),
+        "max_body_bytes": biggest,
         "seconds": time.perf_counter() - t_start,
         "load": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "rows": rows,

@@ -44,6 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, metavar="FILE", help="trial record (JSON)")
     p.add_argument("--retries", type=int, default=8, help="retries of a failed request")
+    p.add_argument(
+        "--lattice-ids",
+        action="store_true",
+        help="report sensed points by their query-lattice ids (4× smaller bodies; a long "
+        "segment's world points can exceed the server's ANATOMAP_MAX_BODY_BYTES)",
+    )
     add_config_args(p)
     p.set_defaults(func=run)
 
@@ -57,9 +63,11 @@ def simulate_robot(
     start_vertex: int,
     seed: int,
     on_step: Any = None,
+    ids_only: bool = False,
 ) -> tuple[Any, dict[str, float]]:
     """Run one session to its end, sensing client-side against ``scenario``'s truth;
-    returns the session and client-side figures."""
+    returns the session and client-side figures. ``ids_only``: report the sensed points
+    by their query-lattice ids (a body about 4× smaller) instead of world points."""
     import numpy as np
 
     from anatomap.client import reading
@@ -67,6 +75,7 @@ def simulate_robot(
 
     world = build_world(scenario, config)
     lattice, cone = world.lattice, world.cone
+    index = {tuple(q): i for i, q in enumerate(world.query_points_mm.tolist())} if ids_only else {}
 
     def sense(apexes: Any, axes: Any) -> list[dict[str, Any]]:
         apexes = np.asarray(apexes, dtype=np.float64).reshape(-1, 3)
@@ -90,17 +99,23 @@ def simulate_robot(
         start_reading=start,
         config=json.loads(json.dumps(config.to_dict())),
     )
-    steps, client_ms = 0, 0.0
+    steps, client_ms, biggest = 0, 0.0, 0
     while not session.done:
         seg = session.segment
         poses = sense(seg.positions_mm, seg.axes)
+        if ids_only:
+            poses = [
+                {"lattice_ids": [index[tuple(q)] for q in p["points_mm"]], "labels": p["labels"]}
+                for p in poses
+            ]
+        biggest = max(biggest, len(json.dumps(poses)))
         t0 = time.perf_counter()
         session.observe(poses)
         client_ms += (time.perf_counter() - t0) * 1e3
         steps += 1
         if on_step is not None:
             on_step(session)
-    return session, {"steps": steps, "client_ms": client_ms}
+    return session, {"steps": steps, "client_ms": client_ms, "max_body_bytes": biggest}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
             method=args.method,
             start_vertex=args.start_vertex,
             seed=args.seed,
+            ids_only=args.lattice_ids,
         )
         record = session.result()
     record["start_index"] = args.start_index
