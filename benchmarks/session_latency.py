@@ -118,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--method", default="ours")
     p.add_argument("--mode", choices=["reported", "ids", "simulate"], default="reported")
     p.add_argument("--layout", type=int, default=0)
+    p.add_argument("--processes", type=int, default=1, help="ANATOMAP_SESSION_PROCESSES")
     args = p.parse_args(argv)
 
     config = EpisodeConfig()
@@ -127,7 +128,13 @@ def main(argv: list[str] | None = None) -> int:
         data = Path(tmp) / "data"
         save_scenario(scenario, data / "scenarios")
         world, sense = _sensor(scenario, config, args.mode == "ids")
-        server = Server(data, ANATOMAP_WORKERS="1", ANATOMAP_SESSION_MAX_LIVE="16").start()
+        server = Server(
+            data,
+            ANATOMAP_WORKERS="1",
+            ANATOMAP_SESSION_MAX_LIVE="16",
+            ANATOMAP_SESSION_PROCESSES=str(args.processes),
+            ANATOMAP_MAX_BODY_BYTES=str(16 * 1024 * 1024),
+        ).start()
         try:
             # one warm-up session (world build, numba's cached code)
             warm: list[dict[str, float]] = []
@@ -204,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "session_latency",
         "method": args.method,
         "mode": args.mode,
+        "session_processes": args.processes,
         "scenario": scenario.id,
         "vertices": int(world.graph.n),
         "lattice_points": len(world.query_points_mm),
