@@ -1,12 +1,14 @@
 """The episode loop (Algorithm 1 of the paper): sense, update the map, plan, execute.
 
 1. The probe starts at a vertex (given, or drawn from ``seed``) and senses there.
-2. Each iteration: update the Bayesian Hilbert map with the lattice points sensed since
-   the last update (each with weight = times seen, or once ever under
-   ``map.repeat_observations = false``); evaluate EI on the query lattice and the vertex values
-   ``g``; the planner picks a goal and a path; the probe executes it, sensing every
-   ``step_mm`` along each edge and at each vertex, until ``replan_mm`` have been
-   travelled (or the path ends, for planners that do not replan).
+2. Each iteration (:meth:`Episode.plan`, then :meth:`Episode.advance` in simulation or
+   :meth:`Episode.observe` with a robot's report): update the Bayesian Hilbert map with
+   the lattice points sensed since the last update (each with weight = times seen, or
+   once ever under ``map.repeat_observations = false``); evaluate EI on the query
+   lattice and the vertex values ``g``; the planner picks a goal and a path; the probe
+   executes it, sensing every ``step_mm`` along each edge and at each vertex, until
+   ``replan_mm`` have been travelled (or the path ends, for planners that do not
+   replan).
 3. The episode stops when ``detection_target`` of the reachable tumor points have been
    inside a sensed cone (checked at every sensing step, so the arc length is the one at
    the crossing), or when the length or iteration budget runs out (``reached=False``).
@@ -198,6 +200,13 @@ class Episode:
         while not ep.done:
             record = ep.step()
         result = ep.result(method="ours", seed=0)
+
+    An iteration is :meth:`plan` (update the map, measure, ask the planner: the next
+    :class:`Segment`, cut where execution stops) and then either :meth:`advance` (sense
+    along it in simulation, against the world's truth; :meth:`step` is the two) or
+    :meth:`observe` (what a robot reported at the poses it visited, and where it is if
+    it left the plan): the planning sessions of the service drive the episode this way,
+    so a robot that follows the plan gets the batch episode's path and lengths.
 
     Finer steps (as :func:`~anatomap.planner.episode.snapshot.planning_snapshot` uses
     them): :meth:`update_map` then :meth:`evaluate_ei` (the map's view now),
