@@ -100,6 +100,7 @@ def _drive(
                     "client_ms": client_ms,
                     "server_ms": resp_ms,
                     "process_ms": api.last_process_ms or float("nan"),
+                    **{f"{k}_ms": v for k, v in api.last_parts_ms.items()},
                     "points": float(
                         sum(len(p.get("points_mm") or p.get("lattice_ids") or ()) for p in poses)
                     ),
@@ -188,6 +189,11 @@ def main(argv: list[str] | None = None) -> int:
                     "server_ms_p99": _pct([s["server_ms"] for s in flat], 99),
                     "process_ms_p50": _pct([s["process_ms"] for s in flat], 50),
                     "process_ms_p99": _pct([s["process_ms"] for s in flat], 99),
+                    **{
+                        f"{part}_ms_p{q}": _pct([s.get(f"{part}_ms", np.nan) for s in flat], q)
+                        for part in ("parse", "check", "step", "log")
+                        for q in (50, 99)
+                    },
                     "client_ms_p50": _pct([s["client_ms"] for s in flat], 50),
                     "client_ms_p99": _pct([s["client_ms"] for s in flat], 99),
                     "points_per_observation": _pct([s["points"] for s in flat], 50),
@@ -200,7 +206,10 @@ def main(argv: list[str] | None = None) -> int:
                     f"{n:3d} session(s), {len(flat)} observations ({args.mode}, "
                     f"{run['points_per_observation']:.0f} points each): server p50 "
                     f"{run['server_ms_p50']:.1f} ms p99 {run['server_ms_p99']:.1f} ms (process "
-                    f"p50 {run['process_ms_p50']:.1f} p99 {run['process_ms_p99']:.1f}); client "
+                    f"p50 {run['process_ms_p50']:.1f} p99 {run['process_ms_p99']:.1f}: step p50 "
+                    f"{run['step_ms_p50']:.1f} p99 {run['step_ms_p99']:.1f}, parse+check p50 "
+                    f"{run['parse_ms_p50'] + run['check_ms_p50']:.1f}, log p50 "
+                    f"{run['log_ms_p50']:.1f}); client "
                     f"p50 {run['client_ms_p50']:.1f} ms p99 {run['client_ms_p99']:.1f} ms; "
                     f"load {load_before} -> {run['load_after']}",
                     flush=True,

@@ -132,6 +132,8 @@ class AnatomapClient:
         self.last_server_ms: float | None = None
         #: The session process's time on the last session request (ms), or None.
         self.last_process_ms: float | None = None
+        #: Its parts for an observation (``{"parse", "check", "step", "log"}`` in ms).
+        self.last_parts_ms: dict[str, float] = {}
 
     def __enter__(self) -> AnatomapClient:
         return self
@@ -167,6 +169,7 @@ class AnatomapClient:
                     self.last_server_ms = _server_ms(resp)
                     process = resp.headers.get("x-session-process-ms")
                     self.last_process_ms = _float(process) if process else None
+                    self.last_parts_ms = _parts(resp.headers.get("x-session-timing", ""))
                     if resp.status_code >= 400:
                         raise _error(resp)
                     return resp
@@ -378,6 +381,16 @@ class Session:
 
     def delete(self) -> None:
         self.client.request("DELETE", f"/sessions/{self.id}")
+
+
+def _parts(header: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for part in header.split(","):
+        name, _, rest = part.strip().partition(";")
+        value = _float(rest[4:]) if rest.startswith("dur=") else None
+        if name and value is not None:
+            out[name] = value
+    return out
 
 
 def _float(text: str) -> float | None:

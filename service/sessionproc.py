@@ -198,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as exc:
             answer = host.error(op, session_id, exc)
         ms = (time.perf_counter() - t0) * 1e3
-        writer.send_bytes(pickle.dumps((answer.status, answer.media_type, answer.body, ms)))
+        reply = (answer.status, answer.media_type, answer.body, ms, answer.timing)
+        writer.send_bytes(pickle.dumps(reply))
         if follow is not None:
             try:
                 follow()

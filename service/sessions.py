@@ -95,6 +95,10 @@ class Answer:
     status: int
     body: bytes
     media_type: str = "application/json"
+    #: Where the session process spent the time (``parse;dur=…, check;…, step;…,
+    #: log;…`` in ms: body validation, snapping and checks, the planning step, the
+    #: fsync'd log line and the answer), sent as ``X-Session-Timing``.
+    timing: str = ""
 
     @classmethod
     def json(cls, status: int, doc: Any) -> Answer:
@@ -814,12 +818,14 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
     A ``seq`` already applied returns the answer it got then (409 if the body differs);
     a lower one never applied is a 409. Nothing changes before the record is valid; the
     log line is fsync'd before the answer leaves."""
+    t0 = time.perf_counter()
     sha = hashlib.sha256(raw).hexdigest()
     try:
         obs = ObservationIn.model_validate_json(raw)
     except ValidationError as exc:
         errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors()]
         return Answer.json(422, validation_body(errors))
+    t1 = time.perf_counter()
     seq = obs.seq
     if seq in session.answers:
         known_sha, body = session.answers[seq]
@@ -832,11 +838,13 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
         record = session.normalise(obs)
     except Rejected as rej:
         return rej.answer
+    t2 = time.perf_counter()
     session.defer_log = True
     try:
         session.apply(record)
     finally:
         session.defer_log = False
+    t3 = time.perf_counter()
     doc = session.step_doc(seq, record["ignored"])
     entry = {
         "seq": seq,
@@ -855,7 +863,10 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
     body = _dumps(doc)
     session.answers[seq] = (sha, body)
     session.last_seq = seq
-    return Answer(200, body)
+    t4 = time.perf_counter()
+    parts = {"parse": t1 - t0, "check": t2 - t1, "step": t3 - t2, "log": t4 - t3}
+    timing = ", ".join(f"{k};dur={v * 1e3:.2f}" for k, v in parts.items())
+    return Answer(200, body, timing=timing)
 
 
 def after_observe(session: LiveSession) -> None:

@@ -42,6 +42,8 @@ class Reply:
     body: bytes
     #: Time the session process spent on the request (ms).
     process_ms: float
+    #: Its parts (``parse;dur=…, check;…, step;…, log;…``), for observations.
+    timing: str = ""
 
 
 class _Proc:
@@ -155,8 +157,8 @@ class _Proc:
                             f"the session request took longer than {timeout_s:g} s "
                             "(ANATOMAP_SESSION_TIMEOUT_S)"
                         )
-                    status, media_type, body, ms = pickle.loads(self.recv.recv_bytes())
-                    return Reply(int(status), str(media_type), bytes(body), float(ms))
+                    status, media_type, body, ms, timing = pickle.loads(self.recv.recv_bytes())
+                    return Reply(int(status), str(media_type), bytes(body), float(ms), str(timing))
                 except (EOFError, OSError, TimeoutError, RuntimeError) as exc:
                     log.error("session process %d died (%s); restarting", self.index, exc)
                     self.kill()

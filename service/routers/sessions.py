@@ -79,6 +79,8 @@ def _exists(settings: Settings, session_id: str) -> Path:
 
 def _reply(reply: Reply) -> Response:
     headers = {"X-Session-Process-Ms": f"{reply.process_ms:.2f}"}
+    if reply.timing:
+        headers["X-Session-Timing"] = reply.timing
     return Response(
         reply.body, status_code=reply.status, media_type=reply.media_type, headers=headers
     )
