@@ -16,6 +16,7 @@ end of the pipe closes (a server killed with -9 included) or its parent changes.
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import pickle
 import signal
@@ -181,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     threadpool_limits(1)
     conf = json.loads(os.environ["ANATOMAP_SESSION_CONF"])
     _warm()
+    gc.freeze()
     host = Host(conf)
     reader = Connection(fd_in, writable=False)
     writer = Connection(fd_out, readable=False)
@@ -205,6 +207,28 @@ def main(argv: list[str] | None = None) -> int:
                 follow()
             except Exception as exc:
                 host.error("events", session_id, exc)
+        _collect_garbage()
+
+
+#: Requests between full cyclic collections (run after an answer, never before one).
+_FULL_GC_EVERY = 1000
+_served = 0
+
+
+def _collect_garbage() -> None:
+    """Keep the cyclic collector off the answer path. A process holding sessions has
+    millions of long-lived objects; a generation-2 collection triggered by a request's
+    allocations (an observation body is tens of thousands of small lists) walks all of
+    them and took ~200 ms at paper scale (the p99 of a step). So after each request
+    everything alive is moved to the permanent generation (``gc.freeze``, cheap), and
+    every ``_FULL_GC_EVERY`` requests, after the answer is out, a full collection runs
+    once (cycles are rare here: arrays, dicts and lists are freed by reference count)."""
+    global _served
+    _served += 1
+    if _served % _FULL_GC_EVERY == 0:
+        gc.unfreeze()
+        gc.collect()
+    gc.freeze()
 
 
 if __name__ == "__main__":
