@@ -6,6 +6,7 @@ import contextlib
 import io
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +23,24 @@ from anatomap.planner.scenario import load_scenario, scenario_dir
 from anatomap.planner.sensing.world import build_world
 from anatomap.planner.testing import tiny_config, tiny_scenario
 from anatomap.service.mcaplog import TOPICS
-from anatomap.service.testing import TINY_CONFIG, sse
+from anatomap.service.testing import TINY_CONFIG, Server, seed_store, sse
 
 SET_TINY = ["--set", "map.hinges=9,9,6", "--set", "map.lattice_mm=4"]
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One server for the tests that need no settings of their own (each server start
+    warms a session process: a few seconds)."""
+    data = tmp_path_factory.mktemp("shared") / "data"
+    seed_store(data, 0)
+    server = Server(data, ANATOMAP_WORKERS="1").start()
+    try:
+        yield server
+    finally:
+        server.stop()
+        log = server.log_path.read_text()
+        assert "Traceback" not in log, log[log.index("Traceback") :][:3000]
 
 
 def _create(c: httpx.Client, **body: Any) -> httpx.Response:
@@ -51,10 +67,10 @@ def _sense(world: Any, positions: Any, axes: Any) -> list[dict[str, Any]]:
     return out
 
 
-def test_robot_sim_through_a_server_equals_evaluate(make_server, tmp_path: Path) -> None:
+def test_robot_sim_through_a_server_equals_evaluate(shared: Server, tmp_path: Path) -> None:
     """The default suite's equivalence check: 1 layout × 1 start × ours (the full set is
     benchmarks/session_equivalence.py and the slow test below)."""
-    server = make_server()
+    server = shared
     store = server.data_dir / "scenarios"
     out = tmp_path / "eval"
     common = ["--methods", "ours", "--no-figures", "--no-progress", "--workers", "1"]
@@ -75,8 +91,8 @@ def test_robot_sim_through_a_server_equals_evaluate(make_server, tmp_path: Path)
     assert set(got) == set(trial)  # the results.json trial format
 
 
-def test_session_api_end_to_end(make_server) -> None:
-    server = make_server()
+def test_session_api_end_to_end(shared: Server) -> None:
+    server = shared
     scn = tiny_scenario(0)
     ref = run_episode(scn, "gain-lookahead", config=tiny_config(), start_vertex=40, seed=3)
     with server.client() as c:
@@ -269,8 +285,9 @@ def test_malformed_observations_are_refused_and_change_nothing(make_server) -> N
         assert got_a == got_b and got_a["segment"]["iteration"] == seg["iteration"] + 1
 
 
-def test_create_validation(make_server) -> None:
-    server = make_server()
+def test_create_validation(shared: Server) -> None:
+    server = shared
+    before = set((server.data_dir / "sessions").iterdir())
     with server.client() as c:
         cases = [
             ({"scenario_id": "nope"}, 404, None),
@@ -299,12 +316,12 @@ def test_create_validation(make_server) -> None:
             assert r.status_code == status, (change, r.text[:300])
             if field:
                 assert field in r.json()["detail"], r.json()
-        assert list((server.data_dir / "sessions").iterdir()) == []
+        assert set((server.data_dir / "sessions").iterdir()) == before  # nothing written
 
 
-def test_deviation_and_inline_workspace(make_server) -> None:
+def test_deviation_and_inline_workspace(shared: Server) -> None:
     """A probe that leaves the plan, and a session on an inline workspace (no truth)."""
-    server = make_server()
+    server = shared
     scn = tiny_scenario(0)
     world = build_world(scn, tiny_config())
     with AnatomapClient(server.url) as api:
