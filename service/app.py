@@ -52,8 +52,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            await dispatcher.stop()  # first: running jobs are re-queued as before
             await asyncio.to_thread(session_host.stop)
-            await dispatcher.stop()
 
     app = FastAPI(
         title="anatomap",
