@@ -42,6 +42,7 @@ __all__ = [
     "MethodsConfig",
     "OracleConfig",
     "PlannerConfig",
+    "PriorConfig",
     "SensorConfig",
     "StopConfig",
     "allowed_keys",
@@ -107,6 +108,41 @@ class SensorConfig(_Section):
         30.0, ge=1.0, lt=90.0, description="Half of the opening angle (degrees)."
     )
 
+    miss_rate_surface: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="Probability that a tumor point at the apex (depth 0) reads healthy; "
+        "interpolated linearly over depth to miss_rate_deep at depth_mm (0: noiseless).",
+    )
+    miss_rate_deep: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="Probability that a tumor point at the full depth depth_mm reads healthy.",
+    )
+    false_positive_rate: float = Field(
+        0.0, ge=0.0, lt=1.0, description="Probability that a healthy point reads tumor."
+    )
+    lateral_falloff: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="Loss of detection towards the cone's edge: a tumor point at lateral "
+        "fraction r (distance from the axis / the cone's radius at its depth, 0..1) is "
+        "detected with probability (1 − miss(depth)) · (1 − lateral_falloff · r²).",
+    )
+
+    @property
+    def noisy(self) -> bool:
+        """Whether readings are drawn (any rate or the falloff non-zero)."""
+        return (
+            self.miss_rate_surface > 0
+            or self.miss_rate_deep > 0
+            or self.false_positive_rate > 0
+            or self.lateral_falloff > 0
+        )
+
     @property
     def tan_half_angle(self) -> float:
         return math.tan(math.radians(self.half_angle_deg))
@@ -166,10 +202,37 @@ class MapConfig(_Section):
     )
     repeat_observations: bool = Field(
         True,
-        description="True (the paper, default): every sensing step's points go to the map, "
-        "so a point seen by k steps counts k times (as weight k). False: a point enters the "
-        "map once, the first time it is seen; EI at observed points then cannot decay by "
-        "re-sensing and the global-argmax goal can oscillate.",
+        description="Under evidence=per-look only. True (the paper): every sensing step's "
+        "points go to the map, so a point seen by k steps counts k times (as weight k). "
+        "False: a point enters the map once with weight 1, the first time it is seen; EI at "
+        "observed points then cannot decay by re-sensing and the global-argmax goal can "
+        "oscillate.",
+    )
+
+    evidence: Literal["per-look", "per-point", "per-mm"] = Field(
+        "per-point",
+        description="Observation model. per-look (the paper, preset paper): every look at a "
+        "lattice point counts once (weight k after k looks, so the evidence scales with "
+        "1/planner.step_mm; repeat_observations=false: once ever). per-point (default): a "
+        "noiseless sensor enters each point once, at first sight, with weight "
+        "evidence_weight; a noisy sensor's looks are weighed per mm of travel as in per-mm. "
+        "per-mm: every look carries weight planner.step_mm / reference_step_mm (evidence "
+        "per mm of travel, independent of the step).",
+    )
+    evidence_weight: float = Field(
+        25.0,
+        gt=0.0,
+        le=1000.0,
+        description="Weight of a point's one observation under evidence=per-point with a "
+        "noiseless sensor (the median number of 2 mm looks an observed point got under "
+        "per-look, measured on synthetic layouts).",
+    )
+    reference_step_mm: float = Field(
+        2.0,
+        gt=0.0,
+        le=50.0,
+        description="The step at which one look weighs 1 under per-mm (and a noisy sensor's "
+        "per-point): weight per look = planner.step_mm / reference_step_mm (mm / mm).",
     )
 
     @field_validator("hinges")
@@ -363,7 +426,70 @@ class MethodsConfig(_Section):
     gain_hideable: GainHideableConfig = Field(default_factory=GainHideableConfig)
 
 
-_SECTIONS = ("sensor", "map", "planner", "stop", "methods")
+class PriorConfig(_Section):
+    """A pre-operative CT prior (see :mod:`anatomap.planner.prior`): the scenario's tumors
+    as a registered CT would show them, fitted into the map before the first look."""
+
+    source: Literal["none", "ct"] = Field(
+        "none", description="none: the map starts from nothing (the paper); ct: a CT prior."
+    )
+    registration_sigma_mm: float = Field(
+        5.0,
+        ge=0.0,
+        le=100.0,
+        description="RMS over the organ of the CT-to-patient displacement (rigid offset plus "
+        "a smooth random field), mm; drawn per trial.",
+    )
+    rigid_fraction: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="Share of the displacement's mean square that is a rigid offset (the "
+        "rest is the smooth deformation field).",
+    )
+    deformation_length_mm: float = Field(
+        40.0, gt=0.0, le=1000.0, description="Correlation length of the deformation field (mm)."
+    )
+    min_detectable_diameter_mm: float = Field(
+        10.0,
+        ge=0.0,
+        le=200.0,
+        description="Lesions with a smaller equivalent diameter are dropped from the CT with "
+        "probability small_lesion_miss (mm).",
+    )
+    small_lesion_miss: float = Field(
+        0.5, ge=0.0, le=1.0, description="Probability that the CT misses a small lesion."
+    )
+    false_lesions: int = Field(
+        0, ge=0, le=20, description="Extra blobs the CT shows where there is no tumor."
+    )
+    false_lesion_diameter_mm: float = Field(
+        10.0, gt=0.0, le=100.0, description="Diameter of each false blob (mm)."
+    )
+    confidence: float = Field(
+        4.0,
+        gt=0.0,
+        le=1000.0,
+        description="Weight of the CT's soft labels in the map, in looks of the noiseless "
+        "sensor (per-look units: 25 ≈ one pass of a 2 mm step).",
+    )
+    base_rate: float = Field(
+        0.01,
+        gt=0.0,
+        lt=0.5,
+        description="Tumor fraction ρ of unexplored tissue: the CT's probability b enters "
+        "the map as the soft label σ(logit b − logit ρ) (b = ρ: ½, no information).",
+    )
+    blur_mm: float | None = Field(
+        None,
+        ge=0.0,
+        le=100.0,
+        description="Gaussian blur of the CT's occupancy before it is fitted (the expected "
+        "registration error), mm; null: registration_sigma_mm.",
+    )
+
+
+_SECTIONS = ("sensor", "map", "planner", "stop", "methods", "prior")
 
 
 class EpisodeConfig(_Section):
@@ -374,6 +500,7 @@ class EpisodeConfig(_Section):
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     stop: StopConfig = Field(default_factory=StopConfig)
     methods: MethodsConfig = Field(default_factory=MethodsConfig)
+    prior: PriorConfig = Field(default_factory=PriorConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (tuples as lists), as results.json records it."""
@@ -412,7 +539,8 @@ class EpisodeConfig(_Section):
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # The first version's numbers (published tables, the phantom gate before issue 10):
     # every weight of the map re-solved at each update.
-    "paper": {"map": {"scope": "global"}},
+    # The paper's observation model: every look counts (evidence ∝ 1 / step).
+    "paper": {"map": {"scope": "global", "evidence": "per-look"}},
 }
 
 

@@ -2,8 +2,8 @@
 
 1. The probe starts at a vertex (given, or drawn from ``seed``) and senses there.
 2. Each iteration: update the Bayesian Hilbert map with the lattice points sensed since
-   the last update (each with weight = times seen, or once ever under
-   ``map.repeat_observations = false``); evaluate EI on the query lattice and the vertex values
+   the last update (their readings as soft labels, weighted by ``map.evidence``: see
+   :meth:`Episode.look_weights`); evaluate EI on the query lattice and the vertex values
    ``g``; the planner picks a goal and a path; the probe executes it, sensing every
    ``step_mm`` along each edge and at each vertex, until ``replan_mm`` have been
    travelled (or the path ends, for planners that do not replan).
@@ -33,6 +33,7 @@ from anatomap.planner.metrics import auprc
 from anatomap.planner.planning import PlanContext, Planner, make_planner
 from anatomap.planner.planning.base import GroundTruth, TruthPlanner
 from anatomap.planner.scenario import Scenario
+from anatomap.planner.sensing.prior import CtPrior, ct_prior, prior_rng
 from anatomap.planner.sensing.world import SensingResult, World, build_world
 from anatomap.planner.stopping import hideable_points, prior_stop_measures
 
@@ -46,6 +47,10 @@ __all__ = [
     "run_episode",
     "start_vertex_for",
 ]
+
+
+#: Stream tag of the sensor's per-trial RNG (``default_rng([seed, _SENSOR_STREAM])``).
+_SENSOR_STREAM = 0x5E45
 
 
 class EpisodeCancelled(Exception):
@@ -121,6 +126,12 @@ class EpisodeResult:
     stop_rule: str = "oracle"
     #: Whether the detection target was crossed (``arc_length_mm`` is then its length).
     crossed_target: bool = False
+    #: Per lesion (scenario tumor) at the stop: ``index``, ``diameter_mm``, ``found``
+    #: (occupancy > ½ on ≥ half its points), ``found_arc_mm`` (arc length of the map
+    #: update that first found it; None if not found at the stop), ``localisation_error_mm``
+    #: (occupancy-weighted centroid within 20 mm against the true one; NaN: nothing above
+    #: ½), ``occupied_fraction``, ``reachable_fraction``, ``prior_shown`` (None: no prior).
+    lesions: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -163,7 +174,8 @@ class Episode:
         self.start = start
         self.map = world.new_map()
         self.observed = np.zeros(len(world.query_points_mm), dtype=bool)
-        self.pending: list[NDArray[np.int64]] = []
+        #: Observations not yet in the map: (lattice ids, soft labels, weights) batches.
+        self.pending: list[tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]] = []
         self.detected = np.zeros(len(world.tumor_points_mm), dtype=bool)
         self.current = start
         self.length_mm = 0.0
@@ -205,7 +217,27 @@ class Episode:
         self._t_start = time.perf_counter()
         # Prior values of the map-stop measures (every lattice point unobserved at μ = ½).
         self._stop_ref = prior_stop_measures(world.incidence, config.map.lattice_mm**3)
+        #: The sensor's RNG (noisy readings; :func:`open_episode` seeds it per trial).
+        self.sensor_rng: np.random.Generator = np.random.default_rng([0, _SENSOR_STREAM])
+        #: The CT prior fitted into the map (None: no prior; see :meth:`apply_prior`).
+        self.prior: CtPrior | None = None
+        #: The last looks absorbed, with their soft labels (for the logs).
+        self.last_looks = np.zeros(0, dtype=np.int64)
+        self.last_readings = np.zeros(0, dtype=np.float64)
+        # Per lesion (the scenario's tumors): arc length at which the map first found it.
+        self._lesion_found_at: list[float | None] = [None] * len(world.lesion_slices)
         self.offer_truth(planner)
+
+    def apply_prior(self, prior: CtPrior) -> None:
+        """Fit the map to a CT prior before the first look: the prior's soft labels on
+        the lattice points it covers enter as pseudo-observations of weight
+        ``prior.confidence`` (see :mod:`anatomap.planner.sensing.prior`)."""
+        rows = prior.rows
+        if len(rows):
+            weights = np.full(len(rows), self.config.prior.confidence)
+            self.map.update(self.world.phi[rows], prior.soft_labels[rows], weights=weights)
+        self.prior = prior
+        self._stale = None
 
     def sense_start(self) -> None:
         """The first observation, at the start pose (Algorithm 1, line 7)."""
@@ -260,14 +292,27 @@ class Episode:
 
     def absorb(self, res: SensingResult, arcs: NDArray) -> bool:
         """Record what the poses of ``res`` sensed (their cumulative arc lengths
-        ``arcs``): the observed lattice points and the detections, pose by pose; True
-        if the detection target was met (the oracle stop)."""
-        seen = res.observed
-        if not self.config.map.repeat_observations:
-            seen = np.unique(seen)
-            seen = seen[~self.observed[seen]]
+        ``arcs``): the looks at lattice points with their readings, and the detections,
+        pose by pose; True if the detection target was met (the oracle stop).
+
+        Readings: ``res.readings`` when given (a robot's report: labels or tumor
+        probabilities per look), else drawn now by :meth:`World.read` from the episode's
+        sensor RNG (the noiseless sensor reads the truth). What enters the map is set by
+        ``map.evidence`` (see :meth:`look_weights`); detection stays truth-side.
+        """
+        seen = np.asarray(res.observed, dtype=np.int64)
+        if res.readings is not None:
+            readings = np.asarray(res.readings, dtype=np.float64)
+        else:
+            readings = self.world.read(res, self.sensor_rng)
+        if readings.shape != seen.shape:
+            raise ValueError(f"readings: {readings.size} values for {len(seen)} looks")
+        if len(readings) and not bool(np.all((readings >= 0.0) & (readings <= 1.0))):
+            raise ValueError("readings: tumor probabilities must lie in [0, 1]")
+        self.last_looks, self.last_readings = seen, readings
+        ids, labels, weights = self.look_weights(seen, readings)
         self.observed[seen] = True
-        self.pending.append(seen)
+        self.pending.append((ids, labels, weights))
         for arc, hits in zip(arcs, res.tumor_hits, strict=True):
             if len(hits):
                 self.detected[hits] = True
@@ -278,26 +323,70 @@ class Episode:
                     return True
         return False
 
-    def update_map(self) -> int:
-        """Feed the map what was sensed since the last update; returns the point count.
+    def look_weights(
+        self, seen: NDArray[np.int64], readings: NDArray[np.float64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        """The observations a batch of looks feeds the map: (lattice ids, soft labels,
+        weights), by ``map.evidence``:
 
-        A lattice point seen by k sensing steps enters once with weight k (identical to
-        k copies of the observation, at the cost of one).
+        - ``per-look``: every look weight 1 (``repeat_observations = false``: only a
+          point's first look ever, weight 1) — the paper; evidence ∝ 1 / step;
+        - ``per-mm``: every look weight ``step_mm / reference_step_mm``, so a pass over a
+          point contributes (its chord through the cone) / reference_step_mm whatever the
+          step;
+        - ``per-point``: noiseless sensor: a point's first look ever, weight
+          ``evidence_weight`` (re-seeing adds nothing; the step does not matter); noisy
+          sensor: as ``per-mm`` (a single noisy look is not a point's truth).
         """
-        seen = np.concatenate(self.pending) if self.pending else np.zeros(0, np.int64)
+        m = self.config.map
+        mode = m.evidence
+        if mode == "per-point" and self.config.sensor.noisy:
+            mode = "per-mm"
+        first_only = (mode == "per-point") or (mode == "per-look" and not m.repeat_observations)
+        if first_only:
+            ids, first = np.unique(seen, return_index=True)
+            fresh = ~self.observed[ids]
+            ids, labels = ids[fresh], readings[first[fresh]]
+            w = m.evidence_weight if mode == "per-point" else 1.0
+            return ids, labels, np.full(len(ids), w)
+        w = 1.0 if mode == "per-look" else self.config.planner.step_mm / m.reference_step_mm
+        return seen, readings, np.full(len(seen), w)
+
+    def update_map(self) -> int:
+        """Feed the map what was sensed since the last update; returns the look count.
+
+        A lattice point with several pending observations enters once, with their summed
+        weight and their weighted mean soft label (exactly the update of the copies: the
+        variational bound is linear in the weighted labels).
+        """
+        pending = self.pending
         self.pending = []
+        seen = np.concatenate([p[0] for p in pending]) if pending else np.zeros(0, np.int64)
         if not len(seen):
             return 0
-        ids, counts = np.unique(seen, return_counts=True)
-        self.map.update(
-            self.world.phi[ids], self.world.query_labels[ids], weights=counts.astype(np.float64)
-        )
+        labels = np.concatenate([p[1] for p in pending])
+        weights = np.concatenate([p[2] for p in pending])
+        ids, inverse = np.unique(seen, return_inverse=True)
+        wsum = np.bincount(inverse, weights=weights, minlength=len(ids))
+        ysum = np.bincount(inverse, weights=weights * labels, minlength=len(ids))
+        self.map.update(self.world.phi[ids], ysum / wsum, weights=wsum)
         changed = self.map.last_block
         if changed is None or self._stale is None or not np.isfinite(self._best_f):
             self._stale = None
         else:
             self._stale = np.union1d(self._stale, changed)
-        return int(counts.sum())
+        self._track_lesions()
+        return int(len(seen))
+
+    def _track_lesions(self) -> None:
+        """Record the arc length at which each lesion is first found by the map
+        (occupancy > 0.5 on at least half its points; evaluation only)."""
+        todo = [k for k, a in enumerate(self._lesion_found_at) if a is None]
+        if not todo:
+            return
+        for k in todo:
+            if self.world.lesion_found(self.map, k):
+                self._lesion_found_at[k] = float(self.length_mm)
 
     def evaluate_ei(self) -> tuple[float, float]:
         """The map's view now: occupancy, EI on the lattice, vertex values ``g``.
@@ -498,6 +587,7 @@ class Episode:
         reached = reason == "target" or (stop.rule == "map" and self.crossed_at is not None)
         n_tumor = len(world.tumor_points_mm)
         curve = self.curve
+        lesions = self.lesion_records()
         return EpisodeResult(
             scenario_id=scenario.id,
             method=method,
@@ -521,7 +611,34 @@ class Episode:
             eval_occupancy=occ_eval,
             stop_rule=stop.rule,
             crossed_target=self.crossed_at is not None,
+            lesions=lesions,
         )
+
+    def lesion_records(self) -> list[dict[str, Any]]:
+        """The per-lesion metrics of the map now (see :attr:`EpisodeResult.lesions`)."""
+        w = self.world
+        if not w.lesion_slices:
+            return []
+        occ_q, _ = self.map.predict(w.phi, w.phi_sq)
+        out = []
+        for k, sl in enumerate(w.lesion_slices):
+            occ = w.lesion_occupancy(self.map, k)
+            frac = float(np.mean(occ > 0.5))
+            found = frac >= 0.5
+            out.append(
+                {
+                    "index": k,
+                    "diameter_mm": float(w.lesion_diameters_mm[k]),
+                    "n_points": int(sl.stop - sl.start),
+                    "found": bool(found),
+                    "found_arc_mm": self._lesion_found_at[k] if found else None,
+                    "localisation_error_mm": w.lesion_localisation_error_mm(occ_q, k),
+                    "occupied_fraction": frac,
+                    "reachable_fraction": float(np.mean(w.tumor_reachable[sl])),
+                    "prior_shown": None if self.prior is None else bool(self.prior.shown[k]),
+                }
+            )
+        return out
 
 
 def open_episode(
@@ -531,10 +648,14 @@ def open_episode(
 
     The one place an episode is set up: :func:`run_episode` (batch evaluation) and the
     service's planning sessions both call it, so that the same (world, method, config,
-    start, seed) gives the same episode whichever drives it. ``seed`` is the trial's seed
-    (for anything drawn per trial).
+    start, seed) gives the same episode whichever drives it. ``seed`` is the trial's seed:
+    it seeds the sensor's RNG (noisy readings) and the CT prior (``prior.source = ct``,
+    fitted into the map here, before the first look), each on a stream of its own.
     """
     ep = Episode(world, config, make_planner(method, config), int(start_vertex))
+    ep.sensor_rng = np.random.default_rng([int(seed), _SENSOR_STREAM])
+    if config.prior.source == "ct":
+        ep.apply_prior(ct_prior(world, config.prior, prior_rng(seed)))
     ep.sense_start()
     return ep
 

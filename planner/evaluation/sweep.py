@@ -187,6 +187,8 @@ def trial_record(result: EpisodeResult, start_index: int) -> dict[str, Any]:
         "length_beyond_target_mm": (
             result.total_length_mm - result.arc_length_mm if result.crossed_target else math.nan
         ),
+        # Per lesion at the stop (see EpisodeResult.lesions).
+        "lesions": result.lesions,
     }
 
 

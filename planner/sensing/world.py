@@ -1,4 +1,4 @@
-"""The simulated sensing world of one scenario: the noiseless sensor and what it precomputes.
+"""The simulated sensing world of one scenario: the sensor and what it precomputes.
 
 A :class:`World` is built once per (scenario, sensor, map settings) and shared by every
 episode on it. It holds
@@ -8,15 +8,17 @@ episode on it. It holds
   lattice points it contains, labelled from the ground truth), and EI is evaluated on
   them. A fixed world lattice (not a pose-attached template) lets the episode know which
   tissue has been seen; whether a re-seen point is fed to the map again is
-  ``map.repeat_observations`` (default True, as in the paper: a point seen by k sensing
-  steps counts k times).
+  ``map.evidence`` (see :mod:`anatomap.planner.episode.loop`).
 - the **vertex incidence**: which lattice points lie in each workspace vertex's cone
   (for the vertex values ``g(V)``);
 - the tumor points and which of them any workspace cone can reach (detection is
   measured over reachable points; the reachable share is reported);
 - the map's features of the lattice and of the evaluation points;
 - a cache of the sensing poses along each travelled (directed) edge and what each sees
-  (:meth:`World.sense_edge`), so re-travelled edges cost a lookup.
+  (:meth:`World.sense_edge`), so re-travelled edges cost a lookup. The cache holds
+  geometry only (lattice ids, each look's depth and lateral fraction); a noisy sensor's
+  readings are drawn per look by :meth:`World.read` from the episode's RNG, never
+  cached.
 
 The part a planner may see is split off as :class:`SensingGeometry` (``world.geometry``):
 the workspace, the sensor, the lattice and the cone incidence, but no label, tumor or
@@ -44,7 +46,7 @@ from anatomap.planner.mapping.hilbert_map import HilbertMap
 from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Scenario, Workspace
 from anatomap.planner.search import Graph
 
-__all__ = ["SensingGeometry", "SensingResult", "World", "build_world"]
+__all__ = ["SensingGeometry", "SensingResult", "World", "build_world", "reading_likelihood"]
 
 
 @dataclass
@@ -52,11 +54,47 @@ class SensingResult:
     """What a batch of poses sensed, and the per-pose detections.
 
     ``observed`` lists the lattice ids inside each pose's cone, concatenated over the
-    poses (an id appears once per pose that saw it).
+    poses (an id appears once per pose that saw it: one *look*). ``tumor_hits`` are the
+    tumor points newly inside each pose's cone (detection: truth side).
+
+    The per-look fields, aligned with ``observed``:
+
+    ``depth_fraction``, ``lateral_fraction`` (float, 0..1)
+        Where the look lies in its cone: depth along the axis / sensor depth, and distance
+        from the axis / the cone's radius at that depth. The simulated sensor fills them
+        (geometry only, cached per edge); the noisy sensor's miss rate depends on them.
+    ``readings`` (float, 0..1)
+        The look's tumor probability P(tumor | reading) under the sensor's likelihood,
+        which the map takes as a soft label. None: not read yet: :meth:`Episode.absorb`
+        draws them from the episode's sensor RNG (:meth:`World.read`; the noiseless sensor
+        reads the truth, 0 or 1). A robot (the service's sessions) reports its own, as
+        labels (0/1) or probabilities.
     """
 
     observed: NDArray[np.int64]
     tumor_hits: list[NDArray[np.int64]]
+    depth_fraction: NDArray[np.float64] | None = None
+    lateral_fraction: NDArray[np.float64] | None = None
+    readings: NDArray[np.float64] | None = None
+
+
+def reading_likelihood(
+    detect: NDArray[np.float64], false_positive_rate: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The soft labels of the two readings: P(tumor | reads tumor) and P(tumor | reads
+    healthy), at prior odds 1:1, for looks with detection probability ``detect``
+    (P(reads tumor | tumor)) and a false-positive rate f (P(reads tumor | healthy)):
+
+    - reads tumor:   d / (d + f)
+    - reads healthy: (1 − d) / ((1 − d) + (1 − f))
+
+    Noiseless (d = 1, f = 0) gives 1 and 0.
+    """
+    d = np.asarray(detect, dtype=np.float64)
+    f = float(false_positive_rate)
+    pos = d / np.maximum(d + f, 1e-300)
+    neg = (1.0 - d) / ((1.0 - d) + (1.0 - f))
+    return pos, neg
 
 
 class SensingGeometry:
@@ -183,6 +221,14 @@ class World:
             self.tumor_reachable = np.zeros(0, dtype=bool)
             self.tumor_incidence = sparse.csr_matrix((ws.n_vertices, 0), dtype=bool)
         self.n_reachable = int(self.tumor_reachable.sum())
+        # Lesions: the scenario's tumors, whose points are stacked in this order.
+        bounds = np.cumsum([0, *(len(t.points_mm) for t in scenario.tumors)])
+        self.lesion_slices = [
+            slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
+        self.lesion_diameters_mm = [t.equivalent_diameter_mm for t in scenario.tumors]
+        self.lesion_centroids_mm = [t.points_mm.mean(axis=0) for t in scenario.tumors]
+        self._tumor_phi: tuple[sparse.csr_matrix, sparse.csr_matrix] | None = None
 
         # Map features of the lattice (rows reused for every observation).
         probe = HilbertMap(scenario.anatomy.box_min_mm, scenario.anatomy.box_max_mm, config.map)
@@ -211,6 +257,41 @@ class World:
     @property
     def incidence_csc(self) -> sparse.csc_matrix:
         return self.geometry.incidence_csc
+
+    @property
+    def tumor_phi(self) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+        """Map features of the tumor points and their squares (evaluation only)."""
+        with self._lock:
+            if self._tumor_phi is None:
+                phi = self.new_map().features(self.tumor_points_mm)
+                self._tumor_phi = (phi, phi.multiply(phi).tocsr())
+            return self._tumor_phi
+
+    def lesion_occupancy(self, hmap: HilbertMap, k: int) -> NDArray[np.float64]:
+        """The map's occupancy mean at lesion ``k``'s points (truth side: evaluation)."""
+        phi, phi_sq = self.tumor_phi
+        sl = self.lesion_slices[k]
+        rows = np.arange(sl.start, sl.stop, dtype=np.int64)
+        occ, _ = hmap.predict_rows(phi, phi_sq, rows)
+        return occ
+
+    def lesion_found(self, hmap: HilbertMap, k: int) -> bool:
+        """Lesion ``k`` is found: occupancy > 0.5 on at least half of its points."""
+        return bool(np.mean(self.lesion_occupancy(hmap, k) > 0.5) >= 0.5)
+
+    def lesion_localisation_error_mm(
+        self, occupancy: NDArray[np.float64], k: int, radius_mm: float = 20.0
+    ) -> float:
+        """Distance (mm) from lesion ``k``'s true centroid to the centroid of the lattice
+        points within ``radius_mm`` of it, weighted by their occupancy above ½
+        (``occupancy`` on the query lattice); NaN when none is above ½."""
+        c = self.lesion_centroids_mm[k]
+        near = np.linalg.norm(self.query_points_mm - c, axis=1) <= radius_mm
+        w = np.clip(occupancy[near] - 0.5, 0.0, None)
+        if not np.any(w > 0):
+            return float("nan")
+        centroid = (w[:, None] * self.query_points_mm[near]).sum(axis=0) / w.sum()
+        return float(np.linalg.norm(centroid - c))
 
     @property
     def phi_csc(self) -> sparse.csc_matrix:
@@ -253,7 +334,62 @@ class World:
             reach[self.cone.contains(apexes[k], axes[k], self.tumor_points_mm[reach])]
             for k in range(n)
         ]
-        return _EdgePoses(apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids)
+        depth, lateral = self.look_geometry(apexes, axes, pose, ids)
+        return _EdgePoses(
+            apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids, depth, lateral
+        )
+
+    def look_geometry(
+        self,
+        apexes: NDArray[np.float64],
+        axes: NDArray[np.float64],
+        pose: NDArray[np.int64],
+        ids: NDArray[np.int64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Depth fraction (depth / sensor depth) and lateral fraction (distance from the
+        axis / cone radius at that depth) of each look ``(pose, lattice id)``, clipped to
+        [0, 1]."""
+        v = self.query_points_mm[ids] - apexes[pose]
+        ax = axes[pose]
+        along = np.einsum("ij,ij->i", v, ax)
+        radial = np.linalg.norm(v - along[:, None] * ax, axis=1)
+        depth = np.clip(along / self.cone.depth_mm, 0.0, 1.0)
+        rim = np.maximum(along, 1e-9) * self.cone.tan_half_angle
+        lateral = np.clip(radial / rim, 0.0, 1.0)
+        return depth, lateral
+
+    def read(self, res: SensingResult, rng: np.random.Generator | None) -> NDArray[np.float64]:
+        """Draw the readings of the looks of ``res`` and return their soft labels
+        (P(tumor | reading), see :func:`reading_likelihood`).
+
+        The noiseless sensor reads the truth (0 or 1, no draw). The noisy one: a tumor
+        point is read as tumor with probability ``d = (1 − miss(depth)) · (1 −
+        lateral_falloff · r²)``, ``miss`` interpolated linearly from
+        ``sensor.miss_rate_surface`` at depth 0 to ``sensor.miss_rate_deep`` at full
+        depth; a healthy point reads tumor with probability ``false_positive_rate``. One
+        uniform draw per look from ``rng`` (the episode's), in look order.
+        """
+        truth = self.query_labels[res.observed]
+        s = self.config.sensor
+        if not s.noisy:
+            return truth.astype(np.float64)
+        if rng is None:
+            raise ValueError("a noisy sensor needs the episode's RNG to draw its readings")
+        if res.depth_fraction is None or res.lateral_fraction is None:
+            raise ValueError("a noisy reading needs the looks' depth and lateral fractions")
+        detect = self.detection_probability(res.depth_fraction, res.lateral_fraction)
+        p_tumor = np.where(truth, detect, s.false_positive_rate)
+        reads_tumor = rng.random(len(truth)) < p_tumor
+        pos, neg = reading_likelihood(detect, s.false_positive_rate)
+        return np.where(reads_tumor, pos, neg)
+
+    def detection_probability(
+        self, depth_fraction: NDArray[np.float64], lateral_fraction: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """P(reads tumor | tumor) of looks at these depth and lateral fractions."""
+        s = self.config.sensor
+        miss = s.miss_rate_surface + (s.miss_rate_deep - s.miss_rate_surface) * depth_fraction
+        return (1.0 - miss) * (1.0 - s.lateral_falloff * lateral_fraction**2)
 
     def sense_edge(
         self, u: int, v: int, n: int, detected: NDArray[np.bool_]
@@ -269,7 +405,13 @@ class World:
             ids = ids[~new[ids]]
             new[ids] = True
             hits.append(ids)
-        return SensingResult(observed=poses.observed, tumor_hits=hits), poses.apexes
+        res = SensingResult(
+            observed=poses.observed,
+            tumor_hits=hits,
+            depth_fraction=poses.depth_fraction,
+            lateral_fraction=poses.lateral_fraction,
+        )
+        return res, poses.apexes
 
     def sense(
         self,
@@ -281,7 +423,8 @@ class World:
         point ids each pose's cone contains."""
         apexes = np.atleast_2d(np.asarray(apexes_mm, dtype=np.float64))
         axes = np.atleast_2d(np.asarray(axes, dtype=np.float64))
-        _, ids = self.lattice.cone_points(self.cone, apexes, axes)
+        pose, ids = self.lattice.cone_points(self.cone, apexes, axes)
+        depth, lateral = self.look_geometry(apexes, axes, pose, ids)
         tp = self.tumor_points_mm
         hits: list[NDArray[np.int64]] = []
         for k in range(len(apexes)):
@@ -291,7 +434,9 @@ class World:
                 undetected = undetected[~inside]
             else:
                 hits.append(np.zeros(0, np.int64))
-        return SensingResult(observed=ids, tumor_hits=hits)
+        return SensingResult(
+            observed=ids, tumor_hits=hits, depth_fraction=depth, lateral_fraction=lateral
+        )
 
 
 @dataclass(frozen=True)
@@ -303,6 +448,10 @@ class _EdgePoses:
     observed: NDArray[np.int64]
     lattice_ids: list[NDArray[np.int64]]
     tumor_ids: list[NDArray[np.int64]]
+    #: Per look (aligned with ``observed``): depth / sensor depth, and distance from the
+    #: axis / cone radius at that depth (geometry only; readings are drawn per look).
+    depth_fraction: NDArray[np.float64]
+    lateral_fraction: NDArray[np.float64]
 
 
 _WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)
