@@ -376,7 +376,7 @@ class Episode:
         else:
             self._stale = np.union1d(self._stale, changed)
         self._track_lesions()
-        return int(len(seen))
+        return len(seen)
 
     def _track_lesions(self) -> None:
         """Record the arc length at which each lesion is first found by the map

@@ -171,4 +171,3 @@ def soft_labels(probability: NDArray[np.float64], base_rate: float) -> NDArray[n
     b = np.clip(probability, base_rate, 1.0 - 1e-3)
     logit = np.log(b / (1.0 - b)) - np.log(base_rate / (1.0 - base_rate))
     return np.asarray(1.0 / (1.0 + np.exp(-logit)), dtype=np.float64)
-

@@ -29,6 +29,7 @@ unknown.
 
 from __future__ import annotations
 
+import itertools
 import threading
 from dataclasses import dataclass
 
@@ -223,9 +224,7 @@ class World:
         self.n_reachable = int(self.tumor_reachable.sum())
         # Lesions: the scenario's tumors, whose points are stacked in this order.
         bounds = np.cumsum([0, *(len(t.points_mm) for t in scenario.tumors)])
-        self.lesion_slices = [
-            slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)
-        ]
+        self.lesion_slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
         self.lesion_diameters_mm = [t.equivalent_diameter_mm for t in scenario.tumors]
         self.lesion_centroids_mm = [t.points_mm.mean(axis=0) for t in scenario.tumors]
         self._tumor_phi: tuple[sparse.csr_matrix, sparse.csr_matrix] | None = None
