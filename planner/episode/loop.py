@@ -217,6 +217,10 @@ class Episode:
         self._t_start = time.perf_counter()
         # Prior values of the map-stop measures (every lattice point unobserved at μ = ½).
         self._stop_ref = prior_stop_measures(world.incidence, config.map.lattice_mm**3)
+        #: Noiseless per-point evidence: an observed point's label is known, so sensing it
+        #: again teaches nothing and its EI is 0 (see :meth:`look_weights`).
+        self.observed_is_known = config.map.evidence == "per-point" and not config.sensor.noisy
+        self._ei_observed = np.zeros(len(world.query_points_mm), dtype=bool)
         #: The sensor's RNG (noisy readings; :func:`open_episode` seeds it per trial).
         self.sensor_rng: np.random.Generator = np.random.default_rng([0, _SENSOR_STREAM])
         #: The CT prior fitted into the map (None: no prior; see :meth:`apply_prior`).
@@ -395,7 +399,9 @@ class Episode:
         features reach a changed hinge are predicted again, EI is recomputed there (or
         everywhere when the incumbent max changed), and ``g`` only for the vertices
         whose cone holds a point whose EI changed. The arrays are new each time (a
-        planner may keep the previous ones). Returns (predict + EI ms, ``g`` ms).
+        planner may keep the previous ones). Under noiseless per-point evidence an
+        observed point's EI is 0 (its label is known: :attr:`observed_is_known`).
+        Returns (predict + EI ms, ``g`` ms).
         """
         t0 = time.perf_counter()
         w, xi = self.world, self.config.planner.xi
@@ -409,12 +415,21 @@ class Episode:
             p[rows], std[rows] = self.map.predict_rows(w.phi, w.phi_sq, rows)
         best = float(p.max())
         self._changed_points = rows  # where the occupancy changed (None: anywhere)
+        known = self.observed_is_known
         if rows is None or best != self._best_f:
             ei = expected_improvement(p, std, best, xi)
             rows = None
+            if known:
+                ei[self.observed] = 0.0
         else:
+            if known:  # newly observed points lose their EI even if the map missed them
+                newly = np.flatnonzero(self.observed & ~self._ei_observed)
+                rows = np.union1d(rows, newly)
             ei = self.ei.copy()
             ei[rows] = expected_improvement(p[rows], std[rows], best, xi)
+            if known:
+                ei[rows[self.observed[rows]]] = 0.0
+        self._ei_observed = self.observed.copy()
         self.occ, self.std, self.ei, self._best_f = p, std, ei, best
         self._stale = np.zeros(0, dtype=np.int64)
         t1 = time.perf_counter()
