@@ -368,7 +368,7 @@ class Episode:
         seen = np.concatenate([p[0] for p in pending]) if pending else np.zeros(0, np.int64)
         if not len(seen):
             return 0
-        labels = np.concatenate([p[1] for p in pending])
+        labels = self.posterior_labels(seen, np.concatenate([p[1] for p in pending]))
         weights = np.concatenate([p[2] for p in pending])
         ids, inverse = np.unique(seen, return_inverse=True)
         wsum = np.bincount(inverse, weights=weights, minlength=len(ids))
@@ -381,6 +381,26 @@ class Episode:
             self._stale = np.union1d(self._stale, changed)
         self._track_lesions()
         return len(seen)
+
+    def posterior_labels(
+        self, ids: NDArray[np.int64], readings: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """The soft labels the map learns from looks at ``ids`` with readings ``r`` =
+        P(tumor | reading) at 1:1 odds: the E-step of EM for a logistic map under a
+        noisy sensor, q = p r / (p r + (1 − p)(1 − r)) with p the map's occupancy at the
+        point before this update (posterior odds = map odds × reading odds). Readings of
+        0 or 1 (the noiseless sensor) stay as they are. Repeated healthy readings at
+        depth thus drive the map towards 0 instead of averaging at the weak label of one
+        look."""
+        soft = (readings > 0.0) & (readings < 1.0)
+        if not np.any(soft):
+            return readings
+        w = self.world
+        p, _ = self.map.predict_rows(w.phi, w.phi_sq, ids[soft])
+        r = readings[soft]
+        out = readings.copy()
+        out[soft] = p * r / (p * r + (1.0 - p) * (1.0 - r))
+        return out
 
     def _track_lesions(self) -> None:
         """Record the arc length at which each lesion is first found by the map
