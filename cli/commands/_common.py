@@ -48,7 +48,8 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        help="JSON file with episode settings: {sensor, map, planner, stop, methods} sections "
+        help="JSON file with episode settings: {sensor, map, planner, stop, methods, prior} "
+        "sections "
         "(as results.json records them; omitted fields keep their defaults)",
     )
     p.add_argument(

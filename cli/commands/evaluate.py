@@ -117,6 +117,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and per trial: method, scenario, start_index, seed, reached, arc_length_mm, auprc)",
     )
     add_config_args(p)
+    p.add_argument(
+        "--prior",
+        choices=["none", "ct"],
+        help="a pre-operative CT prior in the map (sets prior.source; its settings are the "
+        "prior section, e.g. --set prior.registration_sigma_mm=5)",
+    )
     p.epilog = "suites: " + "; ".join(
         f"{s.name}: {s.count} {s.kind} × {s.starts} starts, seed {s.seed}" for s in SUITES.values()
     )
@@ -139,6 +145,8 @@ def run(args: argparse.Namespace) -> int:
     from anatomap.planner.scenario import list_scenarios, scenario_dir
 
     config = config_from_args(args)
+    if args.prior:
+        config = config.replace(prior={"source": args.prior})
     methods = parse_methods(args.methods)
     sources: list[SyntheticSource | StoredSource]
     extra: dict[str, Any] = {"command": "anatomap " + " ".join(sys.argv[1:])}

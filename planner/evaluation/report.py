@@ -132,6 +132,7 @@ def format_summary(doc: dict[str, Any]) -> str:
         "points, over every trial (a random classifier scores the positive rate, "
         f"{_fmt(positive_rate, 4)} on average); ΔAUPRC: paired mean difference to `ours`.",
         "",
+        *_lesion_table(summary),
         "## Unreached trials",
         "",
     ]
@@ -151,6 +152,50 @@ def format_summary(doc: dict[str, Any]) -> str:
             )
     lines.append("")
     return "\n".join(lines)
+
+
+def _pct(r: dict[str, Any]) -> str:
+    if not r["n"]:
+        return "—"
+    return (
+        f"{r['found']}/{r['n']} = {_fmt(r['rate'] * 100, 0)} % "
+        f"[{_fmt(r['ci_low'] * 100, 0)}, {_fmt(r['ci_high'] * 100, 0)}]"
+    )
+
+
+def _lesion_table(summary: dict[str, Any]) -> list[str]:
+    """The per-lesion table (found rates with Wilson 95 % intervals)."""
+    rows = {m: r["lesions"] for m, r in summary.items() if r.get("lesions")}
+    if not rows or not any(x["all"]["n"] for x in rows.values()):
+        return []
+    lines = [
+        "## Lesions",
+        "",
+        "| method | found, all | found, ≥ 8 mm | found, < 8 mm | CT showed: found | "
+        "CT missed: found | CT missed ≥ 8 mm: found | arc when found, median (cm) | "
+        "localisation error, median / p90 (mm) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m, x in rows.items():
+        lines.append(
+            f"| {m} | {_pct(x['all'])} | {_pct(x['ge_8mm'])} | {_pct(x['lt_8mm'])} | "
+            f"{_pct(x['prior_shown'])} | {_pct(x['prior_missed'])} | "
+            f"{_pct(x['prior_missed_ge_8mm'])} | {_cm(x['found_arc_mm_median'])} | "
+            f"{_fmt(x['localisation_error_mm_median'], 1)} / "
+            f"{_fmt(x['localisation_error_mm_p90'], 1)} |"
+        )
+    lines += [
+        "",
+        "A lesion (scenario tumor) is found when the final map's occupancy exceeds 0.5 on at "
+        "least half of its points; its arc is the length at the map update that first found "
+        "it; its localisation error is the distance from its true centroid to the centroid "
+        "of the lattice points within 20 mm, weighted by occupancy above 0.5 (found lesions "
+        "only). Rates with Wilson 95 % intervals, pooled over trials; CT columns only with "
+        "`prior.source = ct`. Detection (the stop rule's 95 %) stays truth-side: a tumor "
+        "point inside a sensed cone.",
+        "",
+    ]
+    return lines
 
 
 def write_summary(path: str | os.PathLike[str], doc: dict[str, Any]) -> None:

@@ -371,11 +371,13 @@ def summarize(
                           "ties", "auprc_diff", "auprc_diff_ci_low",
                           "auprc_diff_ci_high", ...}},   # REF in ("ours", "oracle") run
          "positive_rate_mean", "detection_mean", "median_iteration_ms",
-         "separated_from_reference": "shorter" | "longer" | "not separated"}
+         "separated_from_reference": "shorter" | "longer" | "not separated",
+         "lesions": lesion_summary(...)}   # per-lesion found rates (evaluation.lesions)
 
     ``separated_from_reference`` reads the CI of the paired ratio to ``reference``.
     """
     from anatomap.planner.evaluation import stats
+    from anatomap.planner.evaluation.lesions import lesion_summary
 
     by_method = {m: [t for t in trials if t["method"] == m] for m in methods}
     index = {m: stats.index_trials(ts, m) for m, ts in by_method.items()}
@@ -424,6 +426,7 @@ def summarize(
             "separated_from_reference": (
                 paired[reference]["verdict"] if reference in paired else "not separated"
             ),
+            "lesions": lesion_summary(ts),
         }
     return rows
 
