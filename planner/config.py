@@ -480,6 +480,13 @@ class PriorConfig(_Section):
         description="Tumor fraction ρ of unexplored tissue: the CT's probability b enters "
         "the map as the soft label σ(logit b − logit ρ) (b = ρ: ½, no information).",
     )
+    min_probability: float = Field(
+        0.02,
+        gt=0.0,
+        lt=1.0,
+        description="Lattice points whose CT tumor probability (after the blur) exceeds this "
+        "receive a pseudo-observation; the rest keep the map's uninformed prior.",
+    )
     blur_mm: float | None = Field(
         None,
         ge=0.0,

@@ -302,7 +302,9 @@ class Episode:
         Readings: ``res.readings`` when given (a robot's report: labels or tumor
         probabilities per look), else drawn now by :meth:`World.read` from the episode's
         sensor RNG (the noiseless sensor reads the truth). What enters the map is set by
-        ``map.evidence`` (see :meth:`look_weights`); detection stays truth-side.
+        ``map.evidence`` (see :meth:`look_weights`); detection stays truth-side. ``arcs``
+        continue from :attr:`length_mm` (the length before these poses): a look weighs
+        the travel from the previous pose under per-mm evidence.
         """
         seen = np.asarray(res.observed, dtype=np.int64)
         if res.readings is not None:
@@ -314,7 +316,7 @@ class Episode:
         if len(readings) and not bool(np.all((readings >= 0.0) & (readings <= 1.0))):
             raise ValueError("readings: tumor probabilities must lie in [0, 1]")
         self.last_looks, self.last_readings = seen, readings
-        ids, labels, weights = self.look_weights(seen, readings)
+        ids, labels, weights = self.look_weights(seen, readings, self._look_travel(res, arcs))
         self.observed[seen] = True
         self.pending.append((ids, labels, weights))
         for arc, hits in zip(arcs, res.tumor_hits, strict=True):
@@ -327,15 +329,32 @@ class Episode:
                     return True
         return False
 
+    def _look_travel(self, res: SensingResult, arcs: NDArray) -> NDArray[np.float64]:
+        """The travel (mm) each look stands for: the arc length from the previous pose to
+        its pose (one ``planner.step_mm`` for a pose that did not move, e.g. the start,
+        or when the looks' poses are not known)."""
+        step = self.config.planner.step_mm
+        n = len(res.observed)
+        arcs = np.asarray(arcs, dtype=np.float64)
+        if res.looks_per_pose is None or len(res.looks_per_pose) != len(arcs):
+            return np.full(n, step)
+        gaps = np.diff(arcs, prepend=self.length_mm)
+        gaps = np.where(gaps > 1e-9, gaps, step)
+        return np.repeat(gaps, res.looks_per_pose)
+
     def look_weights(
-        self, seen: NDArray[np.int64], readings: NDArray[np.float64]
+        self,
+        seen: NDArray[np.int64],
+        readings: NDArray[np.float64],
+        travel_mm: NDArray[np.float64] | None = None,
     ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
         """The observations a batch of looks feeds the map: (lattice ids, soft labels,
         weights), by ``map.evidence``:
 
         - ``per-look``: every look weight 1 (``repeat_observations = false``: only a
           point's first look ever, weight 1) — the paper; evidence ∝ 1 / step;
-        - ``per-mm``: every look weight ``step_mm / reference_step_mm``, so a pass over a
+        - ``per-mm``: every look weight (travel it stands for) / ``reference_step_mm``
+          (``travel_mm``: the arc from the previous pose, ≈ ``step_mm``), so a pass over a
           point contributes (its chord through the cone) / reference_step_mm whatever the
           step;
         - ``per-point``: noiseless sensor: a point's first look ever, weight
@@ -353,8 +372,11 @@ class Episode:
             ids, labels = ids[fresh], readings[first[fresh]]
             w = m.evidence_weight if mode == "per-point" else 1.0
             return ids, labels, np.full(len(ids), w)
-        w = 1.0 if mode == "per-look" else self.config.planner.step_mm / m.reference_step_mm
-        return seen, readings, np.full(len(seen), w)
+        if mode == "per-look":
+            return seen, readings, np.ones(len(seen))
+        if travel_mm is None:
+            travel_mm = np.full(len(seen), self.config.planner.step_mm)
+        return seen, readings, np.asarray(travel_mm, dtype=np.float64) / m.reference_step_mm
 
     def update_map(self) -> int:
         """Feed the map what was sensed since the last update; returns the look count.

@@ -19,7 +19,7 @@ lattice (mm):
    ``false_lesion_diameter_mm`` centred on random organ lattice points are added.
 3. **Soft labels**: the occupancy blurred by a Gaussian of ``blur_mm`` (default: σ, the
    expected registration error; at least half a lattice spacing) is the CT's tumor
-   probability b; on the lattice points where b exceeds 0.02 it enters the map as the
+   probability b; on the lattice points where b exceeds ``min_probability`` it enters the map as the
    soft label ``σ(logit b − logit ρ)`` (ρ = ``prior.base_rate``; :func:`soft_labels`),
    as pseudo-observations of weight ``prior.confidence``
    (:meth:`~anatomap.planner.episode.loop.Episode.apply_prior`). Tissue the CT shows
@@ -47,8 +47,6 @@ __all__ = ["CtPrior", "ct_prior", "displacement_field", "prior_rng", "soft_label
 
 #: Fourier features of the smooth deformation field.
 _FEATURES = 64
-#: Blurred occupancy below this gets no pseudo-observation.
-_COVER = 0.02
 
 
 @dataclass(frozen=True)
@@ -144,7 +142,7 @@ def ct_prior(world: World, config: PriorConfig, rng: np.random.Generator) -> CtP
     sp = world.lattice.spacing_mm
     blur = config.registration_sigma_mm if config.blur_mm is None else config.blur_mm
     probability = _blur_on_lattice(world, occupancy, max(blur, 0.5 * sp))
-    rows = np.flatnonzero(probability > _COVER)
+    rows = np.flatnonzero(probability > config.min_probability)
     labels = soft_labels(probability, config.base_rate)
     return CtPrior(u, occupancy, probability, labels, rows, shown, false_centres)
 

@@ -77,6 +77,9 @@ class SensingResult:
     depth_fraction: NDArray[np.float64] | None = None
     lateral_fraction: NDArray[np.float64] | None = None
     readings: NDArray[np.float64] | None = None
+    #: Looks of each pose (summing to ``len(observed)``); None: not known (then every
+    #: pose is taken to be one ``planner.step_mm`` of travel).
+    looks_per_pose: NDArray[np.int64] | None = None
 
 
 def reading_likelihood(
@@ -334,8 +337,9 @@ class World:
             for k in range(n)
         ]
         depth, lateral = self.look_geometry(apexes, axes, pose, ids)
+        counts = np.array([len(x) for x in lattice_ids], dtype=np.int64)
         return _EdgePoses(
-            apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids, depth, lateral
+            apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids, depth, lateral, counts
         )
 
     def look_geometry(
@@ -409,6 +413,7 @@ class World:
             tumor_hits=hits,
             depth_fraction=poses.depth_fraction,
             lateral_fraction=poses.lateral_fraction,
+            looks_per_pose=poses.looks_per_pose,
         )
         return res, poses.apexes
 
@@ -434,7 +439,11 @@ class World:
             else:
                 hits.append(np.zeros(0, np.int64))
         return SensingResult(
-            observed=ids, tumor_hits=hits, depth_fraction=depth, lateral_fraction=lateral
+            observed=ids,
+            tumor_hits=hits,
+            depth_fraction=depth,
+            lateral_fraction=lateral,
+            looks_per_pose=np.bincount(pose, minlength=len(apexes)).astype(np.int64),
         )
 
 
@@ -451,6 +460,7 @@ class _EdgePoses:
     #: axis / cone radius at that depth (geometry only; readings are drawn per look).
     depth_fraction: NDArray[np.float64]
     lateral_fraction: NDArray[np.float64]
+    looks_per_pose: NDArray[np.int64]
 
 
 _WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)
