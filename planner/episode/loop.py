@@ -434,6 +434,15 @@ class Episode:
             if self.world.lesion_found(self.map, k):
                 self._lesion_found_at[k] = float(self.length_mm)
 
+    @property
+    def ei_known(self) -> NDArray[np.bool_]:
+        """The lattice points whose EI the last :meth:`evaluate_ei` set to 0 as known
+        (observed then, under :attr:`observed_is_known`; none otherwise). Read-only."""
+        out = self._ei_observed if self.observed_is_known else np.zeros_like(self.observed)
+        view = out.view()
+        view.flags.writeable = False
+        return view
+
     def evaluate_ei(self) -> tuple[float, float]:
         """The map's view now: occupancy, EI on the lattice, vertex values ``g``.
 

@@ -77,7 +77,8 @@ def test_map_rule_stops_when_everything_is_sensed():
     # Every lattice point sensed (and absorbed by the map): nothing left, stop.
     everything = np.arange(len(world.query_points_mm))
     ep.observed[:] = True
-    ep.pending.append(everything)
+    labels = world.query_labels[everything].astype(np.float64)
+    ep.pending.append((everything, labels, np.ones(len(everything))))
     ep.update_map()
     ep.evaluate_ei()
     resid, cone = map_stop_measures(world.incidence, ep.occ, ep.observed, vq)

@@ -11,9 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anatomap.planner.episode.loop import Episode
+from anatomap.planner.episode.loop import open_episode
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
-from anatomap.planner.planning import make_planner
 from anatomap.planner.sensing.world import build_world
 from anatomap.planner.stopping import map_stop_measures
 from anatomap.planner.testing import (
@@ -24,13 +23,22 @@ from anatomap.planner.testing import (
 )
 
 
-@pytest.mark.parametrize("method", ["ours", "gain-rate"])
-def test_incremental_map_view_is_exact(method: str) -> None:
+@pytest.mark.parametrize(
+    ("method", "evidence", "sensor"),
+    [
+        ("ours", "per-point", {}),
+        ("gain-rate", "per-point", {}),
+        ("ours", "per-look", {}),
+        ("gain-rate", "per-mm", {"miss_rate_deep": 0.3, "false_positive_rate": 0.02}),
+    ],
+)
+def test_incremental_map_view_is_exact(method: str, evidence: str, sensor: dict) -> None:
     scn = tiny_scenario()
-    cfg = tiny_config(stop={"rule": "map", "max_iterations": 12})
+    cfg = tiny_config(
+        stop={"rule": "map", "max_iterations": 12}, map={"evidence": evidence}, sensor=sensor
+    )
     world = build_world(scn, cfg)
-    ep = Episode(world, cfg, make_planner(method, cfg), 0)
-    ep.sense_start()
+    ep = open_episode(world, method, cfg, 0, seed=1)
     steps = 0
     while not ep.done and steps < 12:
         ep.step()
@@ -39,6 +47,8 @@ def test_incremental_map_view_is_exact(method: str) -> None:
         np.testing.assert_array_equal(ep.occ, p)
         np.testing.assert_array_equal(ep.std, std)
         ei = expected_improvement(p, std, float(p.max()), cfg.planner.xi)
+        ei[ep.ei_known] = 0.0  # noiseless per-point evidence: sensed points are known
+        assert ep.ei_known.any() == (evidence == "per-point")
         np.testing.assert_array_equal(ep.ei, ei)
         np.testing.assert_array_equal(ep.g, vertex_values(world.incidence, ei))
         resid, cone = map_stop_measures(world.incidence, ep.occ, ep.observed, 1.0)
