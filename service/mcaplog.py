@@ -15,6 +15,12 @@ topic               schema                       content
                                                  iteration
 ``/map/occupancy``  ``foxglove.PointCloud``      occupancy mean on the query lattice
 ``/map/ei``         ``foxglove.PointCloud``      expected improvement on the query lattice
+``/map/prior``      ``foxglove.PointCloud``      the CT prior's tumor probability on the
+                                                 lattice points it covers, once (jobs with
+                                                 ``prior.source = ct`` only)
+``/sensor/readings`` ``foxglove.PointCloud``     the iteration's readings: per lattice point
+                                                 seen, the mean P(tumor | reading) of its
+                                                 looks (noisy sensor: 0 < value < 1)
 ``/metrics``        ``anatomap.IterationMetrics``  the iteration record (JSON)
 ==================  ===========================  ==========================================
 
@@ -63,6 +69,8 @@ TOPICS: dict[str, str] = {
     "/probe/pose": "foxglove.PoseInFrame",
     "/map/occupancy": "foxglove.PointCloud",
     "/map/ei": "foxglove.PointCloud",
+    "/map/prior": "foxglove.PointCloud",
+    "/sensor/readings": "foxglove.PointCloud",
     "/metrics": "anatomap.IterationMetrics",
 }
 
@@ -174,6 +182,15 @@ class McapLog:
         self._write("/scene/tumors", SceneUpdate(entities=[tumors]).SerializeToString(), t_ns)
         self.checkpoint()
 
+    def prior(self, points_mm: NDArray[np.float64], probability: NDArray[np.float64]) -> None:
+        """The CT prior (its tumor probability) on the lattice points it covers."""
+        t_ns = time.time_ns()
+        keep = np.asarray(probability) > 0
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)[keep]
+        cloud = self._cloud(pts, np.asarray(probability)[keep], "prior", t_ns)
+        self._write("/map/prior", cloud, t_ns)
+        self.checkpoint()
+
     def iteration(self, view: Any) -> None:
         """Log one planning iteration from the planner's ``IterationView``."""
         t_ns = time.time_ns()
@@ -200,6 +217,11 @@ class McapLog:
         points = np.asarray(view.query_points_mm, dtype=np.float64).reshape(-1, 3)
         self._write("/map/occupancy", self._cloud(points, view.occupancy, "occupancy", t_ns), t_ns)
         self._write("/map/ei", self._cloud(points, view.ei, "ei", t_ns), t_ns)
+        readings = getattr(view, "readings", None)
+        if readings is not None and len(readings):
+            where = np.asarray(view.readings_points_mm, dtype=np.float64).reshape(-1, 3)
+            cloud = self._cloud(where, readings, "reading", t_ns)
+            self._write("/sensor/readings", cloud, t_ns)
         metrics = _jsonable(record)
         self._write("/metrics", json.dumps(metrics).encode(), t_ns)
         self.checkpoint()

@@ -11,6 +11,7 @@ from anatomap.planner.config import (
     MapConfig,
     MethodsConfig,
     PlannerConfig,
+    PriorConfig,
     SensorConfig,
     StopConfig,
 )
@@ -64,7 +65,8 @@ class ScenarioList(_Model):
 class JobCreate(_Model):
     """A sensing job: one episode of ``method`` on a stored scenario.
 
-    The sections ``sensor``, ``map``, ``planner``, ``stop`` and ``methods`` are the
+    The sections ``sensor``, ``map``, ``planner``, ``stop``, ``methods`` and ``prior``
+    (a pre-operative CT prior: ``{"prior": {"source": "ct"}}``) are the
     planner's :class:`~anatomap.planner.config.EpisodeConfig` sections themselves (same
     fields, defaults, bounds and strictness as ``--set`` and results.json): a string is
     not a bool, ``true`` is not a number, NaN/Infinity and unknown keys are refused (422
@@ -89,6 +91,7 @@ class JobCreate(_Model):
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     stop: StopConfig = Field(default_factory=StopConfig)
     methods: MethodsConfig = Field(default_factory=MethodsConfig)
+    prior: PriorConfig = Field(default_factory=PriorConfig)
 
     def config(self) -> EpisodeConfig:
         """The episode config these sections make (already validated)."""
@@ -98,6 +101,7 @@ class JobCreate(_Model):
             planner=self.planner,
             stop=self.stop,
             methods=self.methods,
+            prior=self.prior,
         )
 
 

@@ -186,6 +186,8 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
                 "attempt": str(attempt),
             },
         )
+        if config.prior.source == "ct":
+            log.prior(*_prior_cloud(scenario, config, int(params.get("seed", 0))))
         try:
             result = run_episode(
                 scenario,
@@ -205,6 +207,17 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
     data = _plain(result.to_dict())
     write_json_atomic(files.result, data)
     return {"state": "succeeded", "error": None, "summary": summarize(data)}
+
+
+def _prior_cloud(scenario: Any, config: Any, seed: int) -> tuple[Any, Any]:
+    """The CT prior the episode of ``seed`` fits into its map (the same draw: it depends
+    only on the scenario, the config and the seed), as (lattice points, P(tumor))."""
+    from anatomap.planner.sensing.prior import ct_prior, prior_rng
+    from anatomap.planner.sensing.world import build_world
+
+    world = build_world(scenario, config)
+    prior = ct_prior(world, config.prior, prior_rng(seed))
+    return world.query_points_mm, prior.probability
 
 
 def _drop_other_attempts(files: JobFiles, attempt: int) -> None:
@@ -245,9 +258,13 @@ def summarize(result: dict[str, Any]) -> dict[str, Any]:
         "stop_reason",
         "timings",
     )
+    lesions = result.get("lesions")
     out = {k: result.get(k) for k in keys}
     iterations = result.get("iterations")
     out["iterations"] = len(iterations) if isinstance(iterations, list) else iterations
+    if isinstance(lesions, list):
+        out["lesions_found"] = sum(bool(x.get("found")) for x in lesions)
+        out["lesions"] = len(lesions)
     return out
 
 

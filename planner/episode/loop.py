@@ -95,6 +95,10 @@ class IterationView:
     probe_position_mm: NDArray[np.float64]
     probe_normal: NDArray[np.float64]
     path_positions_mm: NDArray[np.float64]
+    #: The looks since the last map update (this iteration's sensing): the lattice points
+    #: seen and the mean reading P(tumor | reading) of their looks.
+    readings_points_mm: NDArray[np.float64] | None = None
+    readings: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -228,6 +232,7 @@ class Episode:
         #: The last looks absorbed, with their soft labels (for the logs).
         self.last_looks = np.zeros(0, dtype=np.int64)
         self.last_readings = np.zeros(0, dtype=np.float64)
+        self._looks_since_update: list[tuple[NDArray[np.int64], NDArray[np.float64]]] = []
         # Per lesion (the scenario's tumors): arc length at which the map first found it.
         self._lesion_found_at: list[float | None] = [None] * len(world.lesion_slices)
         self.offer_truth(planner)
@@ -316,6 +321,7 @@ class Episode:
         if len(readings) and not bool(np.all((readings >= 0.0) & (readings <= 1.0))):
             raise ValueError("readings: tumor probabilities must lie in [0, 1]")
         self.last_looks, self.last_readings = seen, readings
+        self._looks_since_update.append((seen, readings))
         ids, labels, weights = self.look_weights(seen, readings, self._look_travel(res, arcs))
         self.observed[seen] = True
         self.pending.append((ids, labels, weights))
@@ -387,6 +393,7 @@ class Episode:
         """
         pending = self.pending
         self.pending = []
+        self._looks_since_update = []
         seen = np.concatenate([p[0] for p in pending]) if pending else np.zeros(0, np.int64)
         if not len(seen):
             return 0
@@ -634,7 +641,19 @@ class Episode:
             probe_position_mm=self.positions[-1],
             probe_normal=world.normals[self.current],
             path_positions_mm=np.asarray(self.positions),
+            **self._recent_readings(),
         )
+
+    def _recent_readings(self) -> dict[str, NDArray[np.float64]]:
+        """The looks since the last map update, averaged per lattice point."""
+        looks = self._looks_since_update
+        if not looks:
+            return {}
+        ids = np.concatenate([x[0] for x in looks])
+        vals = np.concatenate([x[1] for x in looks])
+        uniq, inverse = np.unique(ids, return_inverse=True)
+        mean = np.bincount(inverse, weights=vals) / np.bincount(inverse)
+        return {"readings_points_mm": self.world.query_points_mm[uniq], "readings": mean}
 
     def result(self, *, method: str, seed: int) -> EpisodeResult:
         """Absorb what was sensed since the last update, score the final map, and report."""
