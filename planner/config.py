@@ -471,7 +471,7 @@ class PriorConfig(_Section):
         gt=0.0,
         le=1000.0,
         description="Weight of the CT's soft labels in the map, in looks of the noiseless "
-        "sensor (per-look units: 25 ≈ one pass of a 2 mm step).",
+        "sensor (per-look units: 25 ≈ one pass of a 2 mm step; chosen on synthetic-dev).",
     )
     base_rate: float = Field(
         0.01,
@@ -481,7 +481,7 @@ class PriorConfig(_Section):
         "the map as the soft label σ(logit b − logit ρ) (b = ρ: ½, no information).",
     )
     min_probability: float = Field(
-        0.02,
+        0.2,
         gt=0.0,
         lt=1.0,
         description="Lattice points whose CT tumor probability (after the blur) exceeds this "
