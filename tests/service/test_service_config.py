@@ -12,7 +12,7 @@ import pytest
 from anatomap.planner.config import EpisodeConfig
 from anatomap.service.testing import TINY_CONFIG, Server, seed_store, submit, wait_state
 
-SECTIONS = ("sensor", "map", "planner", "stop", "methods")
+SECTIONS = ("sensor", "map", "planner", "stop", "methods", "prior")
 
 
 @pytest.fixture(scope="module")
