@@ -400,7 +400,7 @@ class Episode:
         labels = self.posterior_labels(seen, np.concatenate([p[1] for p in pending]))
         weights = np.concatenate([p[2] for p in pending])
         ids, inverse = np.unique(seen, return_inverse=True)
-        wsum = np.bincount(inverse, weights=weights, minlength=len(ids))
+        wsum = np.bincount(inverse, weights=weights, minlength=len(ids)).astype(np.float64)
         ysum = np.bincount(inverse, weights=weights * labels, minlength=len(ids))
         self.map.update(self.world.phi[ids], ysum / wsum, weights=wsum)
         changed = self.map.last_block

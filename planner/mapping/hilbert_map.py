@@ -187,12 +187,15 @@ class HilbertMap:
     def update(
         self,
         phi: sparse.csr_matrix,
-        labels: NDArray[np.bool_],
+        labels: NDArray[np.bool_] | NDArray[np.floating],
         weights: NDArray[np.floating] | None = None,
     ) -> None:
-        """Absorb observations: feature rows ``phi`` (n, M), binary ``labels`` (n,).
+        """Absorb observations: feature rows ``phi`` (n, M), ``labels`` (n,) binary or
+        soft (tumor probabilities in [0, 1]: the Bernoulli log-likelihood y·a − log(1 +
+        eᵃ) and its Jaakkola–Jordan bound are linear in y).
 
-        ``weights`` (n,) counts repeated observations: weight k is exactly k copies.
+        ``weights`` (n,) counts repeated observations: weight k is exactly k copies
+        (and may be fractional: evidence per mm of travel, a prior's confidence).
         """
         if phi.shape[0] == 0:
             self.last_block = np.zeros(0, dtype=np.int64)

@@ -344,8 +344,8 @@ class World:
 
     def look_geometry(
         self,
-        apexes: NDArray[np.float64],
-        axes: NDArray[np.float64],
+        apexes: NDArray[np.floating],
+        axes: NDArray[np.floating],
         pose: NDArray[np.int64],
         ids: NDArray[np.int64],
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
