@@ -487,6 +487,14 @@ class PriorConfig(_Section):
         description="Lattice points whose CT tumor probability (after the blur) exceeds this "
         "receive a pseudo-observation; the rest keep the map's uninformed prior.",
     )
+    negative_rate: float | None = Field(
+        None,
+        gt=0.0,
+        lt=0.5,
+        description="Tumor probability of tissue the CT shows as healthy (it misses small "
+        "lesions): its lattice points enter the map with the soft label σ(logit "
+        "negative_rate − logit base_rate); null: they keep the map's uninformed prior.",
+    )
     blur_mm: float | None = Field(
         None,
         ge=0.0,

@@ -142,8 +142,14 @@ def ct_prior(world: World, config: PriorConfig, rng: np.random.Generator) -> CtP
     sp = world.lattice.spacing_mm
     blur = config.registration_sigma_mm if config.blur_mm is None else config.blur_mm
     probability = _blur_on_lattice(world, occupancy, max(blur, 0.5 * sp))
-    rows = np.flatnonzero(probability > config.min_probability)
+    positive = probability > config.min_probability
     labels = soft_labels(probability, config.base_rate)
+    if config.negative_rate is None:
+        rows = np.flatnonzero(positive)
+    else:  # the CT's healthy tissue is less likely than unexplored tissue
+        rows = np.arange(len(q))
+        negative = soft_labels(np.array([config.negative_rate]), config.base_rate)[0]
+        labels[~positive] = negative
     return CtPrior(u, occupancy, probability, labels, rows, shown, false_centres)
 
 
@@ -165,7 +171,7 @@ def soft_labels(probability: NDArray[np.float64], base_rate: float) -> NDArray[n
     """The map's soft labels of CT tumor probabilities ``probability``: the CT's odds
     against the base rate ρ, ``y = σ(logit b − logit ρ)``. The map's uninformed 1:1 prior
     stands for unexplored tissue at the base rate (as gain-rate's calibration reads it),
-    so b = ρ gives ½ (no information) and b ≫ ρ a label near 1."""
-    b = np.clip(probability, base_rate, 1.0 - 1e-3)
+    so b = ρ gives ½ (no information), b ≫ ρ a label near 1 and b < ρ one below ½."""
+    b = np.clip(probability, 1e-6, 1.0 - 1e-3)
     logit = np.log(b / (1.0 - b)) - np.log(base_rate / (1.0 - base_rate))
     return np.asarray(1.0 / (1.0 + np.exp(-logit)), dtype=np.float64)

@@ -229,8 +229,12 @@ def test_prior_moves_drops_and_adds_lesions() -> None:
 
 def test_soft_labels_against_the_base_rate() -> None:
     y = soft_labels(np.array([0.01, 0.5, 0.001]), 0.01)
-    assert y[0] == pytest.approx(0.5) and y[2] == pytest.approx(0.5)
+    assert y[0] == pytest.approx(0.5)
     assert y[1] == pytest.approx(0.99)
+    # odds 0.001/0.999 against 0.01/0.99: 0.0991 → 0.0901
+    assert y[2] == pytest.approx(
+        (0.001 / 0.999) / (0.01 / 0.99) / (1 + 0.001 / 0.999 / (0.01 / 0.99))
+    )
 
 
 def test_prior_never_changes_the_oracle() -> None:
@@ -276,3 +280,14 @@ def test_lesion_records_and_summary() -> None:
     assert s["all"]["n"] == len(scn.tumors) and s["prior_missed"]["n"] == 0
     lo, hi = wilson_interval(9, 10)
     assert lo == pytest.approx(0.5958, abs=1e-3) and hi == pytest.approx(0.9821, abs=1e-3)
+
+
+def test_negative_rate_marks_the_ct_healthy_tissue() -> None:
+    cfg = tiny_config(prior={"source": "ct", "registration_sigma_mm": 0.0, "negative_rate": 0.002})
+    world = build_world(tiny_scenario(), cfg)
+    prior = ct_prior(world, cfg.prior, np.random.default_rng(0))
+    assert len(prior.rows) == len(world.query_points_mm)  # every point gets a label
+    healthy = prior.probability <= cfg.prior.min_probability
+    np.testing.assert_allclose(prior.soft_labels[healthy], soft_labels(np.array([0.002]), 0.01)[0])
+    assert np.all(prior.soft_labels[healthy] < 0.5)
+    assert np.all(prior.soft_labels[world.query_labels] > 0.5)
