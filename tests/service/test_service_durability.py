@@ -9,7 +9,12 @@ import pytest
 
 from anatomap.service.testing import Server, follow, submit, wait_state
 
-LONG = {"stop": {"detection_target": 1.0, "max_iterations": 40, "max_length_mm": 100000.0}}
+#: A long job: the paper's per-look evidence (the default per-point model can reach a
+#: 100 % target on the tiny scenario within a few iterations).
+LONG = {
+    "stop": {"detection_target": 1.0, "max_iterations": 40, "max_length_mm": 100000.0},
+    "map": {"hinges": [9, 9, 6], "lattice_mm": 4.0, "evidence": "per-look"},
+}
 
 
 def _alive(pid: int) -> bool:
@@ -86,7 +91,10 @@ def follow_until_iteration(c, job_id):
 def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None:
     server: Server = make_server("graceful", ANATOMAP_WORKERS="1")
     with server.client() as c:
-        longer = {"stop": {**LONG["stop"], "max_iterations": 150}}  # outlasts the 5 s grace
+        longer = {
+            "stop": {**LONG["stop"], "max_iterations": 150},
+            "map": LONG["map"],
+        }  # > 5 s grace
         job_id = submit(c, "tiny-0-0", seed=8, **longer).json()["id"]
         with c.stream("GET", f"/jobs/{job_id}/events") as stream:  # held open across the stop
             for line in stream.iter_lines():

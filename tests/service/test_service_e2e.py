@@ -15,6 +15,10 @@ from mcap_protobuf.decoder import DecoderFactory
 from anatomap.service.mcaplog import TOPICS
 from anatomap.service.testing import follow, sse, submit, wait_state
 
+#: A long job: the paper's per-look evidence (the default per-point model can reach a
+#: 100 % target on the tiny scenario within a few iterations).
+PER_LOOK_MAP = {"hinges": [9, 9, 6], "lattice_mm": 4.0, "evidence": "per-look"}
+
 
 def test_job_end_to_end(make_server) -> None:
     server = make_server()
@@ -117,6 +121,7 @@ def test_live_log_and_cancel(make_server) -> None:
             c,
             "tiny-0-0",
             stop={"detection_target": 1.0, "max_iterations": 400, "max_length_mm": 100000.0},
+            map=PER_LOOK_MAP,
             seed=1,
         )
         job_id = resp.json()["id"]
@@ -159,6 +164,7 @@ def test_queued_job_cancels_at_once(make_server) -> None:
             c,
             "tiny-0-0",
             stop={"detection_target": 1.0, "max_iterations": 400, "max_length_mm": 100000.0},
+            map=PER_LOOK_MAP,
         ).json()["id"]
         queued = submit(c, "tiny-0-0").json()["id"]
         resp = c.delete(f"/jobs/{queued}")

@@ -68,7 +68,10 @@ def test_ids_and_limits(server) -> None:
         assert c.get("/jobs/" + "a" * 32 + "/events").status_code == 404
 
         # Queue limit 2 with one worker: a long job runs, two wait, the next is refused.
-        long = {"stop": {"detection_target": 1.0, "max_iterations": 400, "max_length_mm": 1e5}}
+        long = {
+            "stop": {"detection_target": 1.0, "max_iterations": 400, "max_length_mm": 1e5},
+            "map": {"hinges": [9, 9, 6], "lattice_mm": 4.0, "evidence": "per-look"},
+        }
         first = submit(c, "tiny-0-0", **long).json()["id"]
         codes = [submit(c, "tiny-0-0", **long).status_code for _ in range(4)]
         assert codes.count(202) >= 2 and 429 in codes, codes
