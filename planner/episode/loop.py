@@ -315,7 +315,7 @@ class Episode:
         if res.readings is not None:
             readings = np.asarray(res.readings, dtype=np.float64)
         else:
-            readings = self.world.read(res, self.sensor_rng)
+            readings = self.world.read(res, self.sensor_rng, self.config.sensor)
         if readings.shape != seen.shape:
             raise ValueError(f"readings: {readings.size} values for {len(seen)} looks")
         if len(readings) and not bool(np.all((readings >= 0.0) & (readings <= 1.0))):

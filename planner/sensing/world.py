@@ -39,7 +39,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from anatomap.planner.caching import EDGE_POSES_CACHE_SIZE, WORLD_CACHE_SIZE, BoundedCache
-from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.config import EpisodeConfig, SensorConfig
 from anatomap.planner.geometry.cone import Cone, LatticeIndex
 from anatomap.planner.geometry.points import lattice_points
 from anatomap.planner.kernels import csr_rows_union
@@ -361,7 +361,12 @@ class World:
         lateral = np.clip(radial / rim, 0.0, 1.0)
         return depth, lateral
 
-    def read(self, res: SensingResult, rng: np.random.Generator | None) -> NDArray[np.float64]:
+    def read(
+        self,
+        res: SensingResult,
+        rng: np.random.Generator | None,
+        sensor: SensorConfig | None = None,
+    ) -> NDArray[np.float64]:
         """Draw the readings of the looks of ``res`` and return their soft labels
         (P(tumor | reading), see :func:`reading_likelihood`).
 
@@ -370,27 +375,31 @@ class World:
         lateral_falloff · r²)``, ``miss`` interpolated linearly from
         ``sensor.miss_rate_surface`` at depth 0 to ``sensor.miss_rate_deep`` at full
         depth; a healthy point reads tumor with probability ``false_positive_rate``. One
-        uniform draw per look from ``rng`` (the episode's), in look order.
+        uniform draw per look from ``rng`` (the episode's), in look order. ``sensor``:
+        the episode's sensor settings (default: the world's).
         """
         truth = self.query_labels[res.observed]
-        s = self.config.sensor
+        s = self.config.sensor if sensor is None else sensor
         if not s.noisy:
             return truth.astype(np.float64)
         if rng is None:
             raise ValueError("a noisy sensor needs the episode's RNG to draw its readings")
         if res.depth_fraction is None or res.lateral_fraction is None:
             raise ValueError("a noisy reading needs the looks' depth and lateral fractions")
-        detect = self.detection_probability(res.depth_fraction, res.lateral_fraction)
+        detect = self.detection_probability(res.depth_fraction, res.lateral_fraction, s)
         p_tumor = np.where(truth, detect, s.false_positive_rate)
         reads_tumor = rng.random(len(truth)) < p_tumor
         pos, neg = reading_likelihood(detect, s.false_positive_rate)
         return np.where(reads_tumor, pos, neg)
 
     def detection_probability(
-        self, depth_fraction: NDArray[np.float64], lateral_fraction: NDArray[np.float64]
+        self,
+        depth_fraction: NDArray[np.float64],
+        lateral_fraction: NDArray[np.float64],
+        sensor: SensorConfig | None = None,
     ) -> NDArray[np.float64]:
         """P(reads tumor | tumor) of looks at these depth and lateral fractions."""
-        s = self.config.sensor
+        s = self.config.sensor if sensor is None else sensor
         miss = s.miss_rate_surface + (s.miss_rate_deep - s.miss_rate_surface) * depth_fraction
         return (1.0 - miss) * (1.0 - s.lateral_falloff * lateral_fraction**2)
 
