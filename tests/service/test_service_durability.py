@@ -9,7 +9,12 @@ import pytest
 
 from anatomap.service.testing import Server, follow, submit, wait_state
 
-LONG = {"stop": {"detection_target": 1.0, "max_iterations": 40, "max_length_mm": 100000.0}}
+#: A long job: the paper's per-look evidence (the default per-point model can reach a
+#: 100 % target on the tiny scenario within a few iterations).
+LONG = {
+    "stop": {"detection_target": 1.0, "max_iterations": 40, "max_length_mm": 100000.0},
+    "map": {"hinges": [9, 9, 6], "lattice_mm": 4.0, "evidence": "per-look"},
+}
 
 
 def _alive(pid: int) -> bool:
@@ -89,7 +94,8 @@ def test_graceful_stop_requeues_without_spending_an_attempt(make_server) -> None
         # Never done by its stop rule, so it runs its 1000 iterations (~10 s on the tiny
         # scenario): it outlasts uvicorn's 5 s grace on any machine.
         longer = {
-            "stop": {**LONG["stop"], "rule": "map", "map_residual": 0.0, "max_iterations": 1000}
+            "stop": {**LONG["stop"], "rule": "map", "map_residual": 0.0, "max_iterations": 1000},
+            "map": LONG["map"],
         }
         job_id = submit(c, "tiny-0-0", seed=8, **longer).json()["id"]
         with c.stream("GET", f"/jobs/{job_id}/events") as stream:  # held open across the stop
