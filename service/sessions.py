@@ -255,14 +255,10 @@ class LiveSession:
             self.has_truth = False
         truth_world = build_world(self.scenario, self.config)
         self.truth_world = truth_world
-        # The session's own view of the world: the shared geometry and caches, but its
-        # own lattice labels (what the probe reported; the truth where it simulated).
+        # The session's own view of the world: the shared geometry, caches and truth
+        # (simulated steps read it); what the probe reports reaches the map as the
+        # readings of its SensingResults, never through the world's labels.
         world = copy.copy(truth_world)
-        world.query_labels = (
-            truth_world.query_labels.copy()
-            if self.has_truth
-            else np.zeros(len(truth_world.query_points_mm), dtype=bool)
-        )
         self.world = world
         self.method = str(spec["method"])
         self.seed = int(spec["seed"])
@@ -278,14 +274,13 @@ class LiveSession:
         self._views: list[Any] = []
         start_reading = spec.get("start_reading")
         if start_reading is not None or not self.has_truth:
-            ids, labels = _decode(start_reading)
-            self._set_labels(ids, labels)
+            ids, values = _decode(start_reading)
             hits = self._truth_hits_at(
                 truth_world.positions_mm[self.start], truth_world.normals[self.start]
             )
 
             def start_sense(apexes: Any, axes: Any, undetected: Any) -> SensingResult:
-                return SensingResult(observed=ids, tumor_hits=[hits])
+                return SensingResult(observed=ids, tumor_hits=[hits], readings=values)
 
             world.sense = start_sense  # type: ignore[method-assign,assignment]
         self.ep: Episode = open_episode(world, self.method, self.config, self.start, self.seed)
@@ -311,10 +306,6 @@ class LiveSession:
                 continue
             self.segment = seg
             return
-
-    def _set_labels(self, ids: NDArray[np.int64], labels: NDArray[np.bool_]) -> None:
-        if len(ids):
-            self.world.query_labels[ids] = labels
 
     def _truth_hits_at(self, apex: NDArray, axis: NDArray) -> NDArray[np.int64]:
         if not self.has_truth:
@@ -351,12 +342,11 @@ class LiveSession:
             detected = ep.detected.copy()
             hits_at = self._truth_hits_along(seg, len(record["poses"]))
             for k, item in enumerate(record["poses"]):
-                ids, labels = _decode(item)
-                self._set_labels(ids, labels)
+                ids, values = _decode(item)
                 hits = hits_at[k]
                 hits = hits[~detected[hits]]
                 detected[hits] = True
-                readings.append(SensingResult(observed=ids, tumor_hits=[hits]))
+                readings.append(SensingResult(observed=ids, tumor_hits=[hits], readings=values))
             deviation = None
             dev = record.get("deviation")
             if dev is not None:
@@ -364,15 +354,14 @@ class LiveSession:
                 position = np.asarray(dev["position_mm"], dtype=np.float64)
                 reading = None
                 if "ids" in dev:
-                    ids, labels = _decode(dev)
-                    self._set_labels(ids, labels)
+                    ids, values = _decode(dev)
                     hits = np.zeros(0, dtype=np.int64)
                     if self.has_truth:
                         tw = self.truth_world
                         undetected = np.flatnonzero(tw.tumor_reachable & ~detected)
                         sensed = tw.sense(position[None], tw.normals[vertex][None], undetected)
                         hits = sensed.tumor_hits[0]
-                    reading = SensingResult(observed=ids, tumor_hits=[hits])
+                    reading = SensingResult(observed=ids, tumor_hits=[hits], readings=values)
                 deviation = Deviation(vertex=vertex, position_mm=position, reading=reading)
             rec = ep.observe(readings, deviation=deviation)
         self._log_iteration(rec)
@@ -616,13 +605,16 @@ class LiveSession:
 def snap_reading(
     scenario: Scenario, world: World, limits: Limits, reading: Reading, where: str
 ) -> tuple[dict[str, Any], int]:
-    """Reported points → query-lattice ids (within the snap tolerance), labels."""
+    """Reported points → query-lattice ids (within the snap tolerance) and their
+    readings: labels (stored as a 0/1 string) or tumor probabilities (stored as floats,
+    which the map takes as soft labels under the sensor's likelihood)."""
     if reading.labels is not None:
-        labels = np.asarray(reading.labels, dtype=bool)
+        labels = np.asarray(reading.labels, dtype=np.float64)
     elif reading.probabilities is not None:
-        labels = np.asarray(reading.probabilities, dtype=np.float64) >= 0.5
+        labels = np.asarray(reading.probabilities, dtype=np.float64)
     else:
-        labels = np.zeros(0, dtype=bool)
+        labels = np.zeros(0, dtype=np.float64)
+    soft = reading.probabilities is not None
     if reading.lattice_ids is not None:
         ids = np.asarray(reading.lattice_ids, dtype=np.int64)
         n_query = len(world.query_points_mm)
@@ -637,8 +629,7 @@ def snap_reading(
                 )
             )
         ids, first = np.unique(ids, return_index=True)
-        entry = {"ids": ids.tolist(), "labels": "".join("1" if b else "0" for b in labels[first])}
-        return entry, 0
+        return _entry(ids, labels[first], soft), 0
     pts = np.asarray(reading.points_mm, dtype=np.float64).reshape(-1, 3)
     a = scenario.anatomy
     outside = np.flatnonzero(np.any((pts < a.box_min_mm) | (pts > a.box_max_mm), axis=1))
@@ -677,8 +668,14 @@ def snap_reading(
     ids, labels = ids[keep], labels[keep]
     # one observation per lattice point and pose (as the simulated sensor reports)
     ids, first = np.unique(ids, return_index=True)
-    entry = {"ids": ids.tolist(), "labels": "".join("1" if b else "0" for b in labels[first])}
-    return entry, int((~keep).sum())
+    return _entry(ids, labels[first], soft), int((~keep).sum())
+
+
+def _entry(ids: NDArray[np.int64], readings: NDArray[np.float64], soft: bool) -> dict[str, Any]:
+    """A pose's normalised record: lattice ids, and labels or probabilities."""
+    if soft:
+        return {"ids": ids.tolist(), "p": [float(x) for x in readings]}
+    return {"ids": ids.tolist(), "labels": "".join("1" if b else "0" for b in readings > 0.5)}
 
 
 def _n_points(reading: Reading) -> int:
@@ -689,12 +686,15 @@ def _ends_on_vertex(seg: Segment, n_visited: int) -> bool:
     return n_visited in set(np.cumsum(seg.steps).tolist())
 
 
-def _decode(item: dict[str, Any] | None) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+def _decode(item: dict[str, Any] | None) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """A pose's lattice ids and readings (tumor probabilities; labels as 0 or 1)."""
     if not item:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float64)
     ids = np.asarray(item.get("ids", []), dtype=np.int64)
+    if "p" in item:
+        return ids, np.asarray(item["p"], dtype=np.float64)
     labels = np.frombuffer(str(item.get("labels", "")).encode(), dtype=np.uint8) == ord("1")
-    return ids, labels
+    return ids, labels.astype(np.float64)
 
 
 def _answer_hash(doc: dict[str, Any]) -> str:

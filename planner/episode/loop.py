@@ -197,6 +197,20 @@ class Deviation:
     reading: SensingResult | None = None
 
 
+def _poses_result(poses: list[SensingResult]) -> SensingResult:
+    """One result for consecutive one-pose reports: their looks in order, each pose's
+    detections, and their readings (None unless every pose reported its own)."""
+    readings = None
+    if all(r.readings is not None for r in poses):
+        readings = np.concatenate([np.asarray(r.readings, dtype=np.float64) for r in poses])
+    return SensingResult(
+        observed=np.concatenate([r.observed for r in poses]),
+        tumor_hits=[h for r in poses for h in r.tumor_hits],
+        readings=readings,
+        looks_per_pose=np.array([len(r.observed) for r in poses], dtype=np.int64),
+    )
+
+
 def start_vertex_for(scenario: Scenario, seed: int) -> int:
     """The start vertex drawn uniformly from the workspace with ``seed``."""
     rng = np.random.default_rng([int(seed), 0x57A27])
@@ -789,10 +803,7 @@ class Episode:
             k += len(got)
             apexes = self.world.edge_poses(u, v, n).apexes
             if len(got) == n:
-                res = SensingResult(
-                    observed=np.concatenate([r.observed for r in got]),
-                    tumor_hits=[h for r in got for h in r.tumor_hits],
-                )
+                res = _poses_result(got)
                 if self._traverse(u, v, n, res, apexes, reached):
                     met = True
                     break
@@ -802,10 +813,7 @@ class Episode:
             a, b = self.world.positions_mm[u], self.world.positions_mm[v]
             edge_len = float(np.linalg.norm(b - a))
             t = np.arange(1, len(got) + 1) / n
-            res = SensingResult(
-                observed=np.concatenate([r.observed for r in got]),
-                tumor_hits=[h for r in got for h in r.tumor_hits],
-            )
+            res = _poses_result(got)
             met = self.absorb(res, self.length_mm + t * edge_len)
             if met:
                 j = int(np.searchsorted(self.length_mm + t * edge_len, self.crossed_at or 0.0))

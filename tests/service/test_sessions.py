@@ -419,3 +419,30 @@ def test_robot_sim_equals_evaluate_at_paper_scale() -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.main(["--methods", "ours,gain-lookahead"]) == 0
+
+
+def test_reported_probabilities_reach_the_map_as_soft_labels(shared: Server) -> None:
+    """A report's tumor probabilities are the looks' readings: 0/1 probabilities give
+    the map of the same labels, softened ones a different map (issue 11's soft labels),
+    and nothing a client reports changes what a simulated step reads (the truth)."""
+    world = build_world(tiny_scenario(0), tiny_config())
+    maps = []
+    with shared.client() as c:
+        for kind in ("labels", "hard", "soft"):
+            first = _create(c, start_vertex=12).json()
+            body = _valid(world, first["segment"], 0)
+            for pose in body["poses"]:
+                labels = np.asarray(pose.pop("labels"), dtype=np.float64)
+                if kind == "labels":
+                    pose["labels"] = [bool(x) for x in labels]
+                else:
+                    soft = 0.05 + 0.9 * labels if kind == "soft" else labels
+                    pose["probabilities"] = soft.tolist()
+            r = c.post(f"/sessions/{first['id']}/observations", json=body)
+            assert r.status_code == 200, r.text
+            # a simulated step afterwards: the same in all three sessions' worlds
+            r = c.post(f"/sessions/{first['id']}/observations", json={"seq": 1, "simulate": True})
+            assert r.status_code == 200, r.text
+            maps.append(np.asarray(c.get(f"/sessions/{first['id']}/map").json()["occupancy"]))
+    assert np.array_equal(maps[0], maps[1])
+    assert not np.allclose(maps[0], maps[2])
