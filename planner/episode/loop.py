@@ -770,7 +770,9 @@ class Episode:
         t0 = time.perf_counter()
         reached, met = [seg.vertices[0]], False
         for (u, v), n in zip(itertools.pairwise(seg.vertices), seg.steps, strict=True):
-            res, apexes = self.world.sense_edge(u, v, n, self.detected)
+            res, apexes = self.world.sense_edge(
+                u, v, n, self.detected, geometry=self.config.sensor.noisy
+            )
             if self._traverse(u, v, n, res, apexes, reached):
                 met = True
                 break
@@ -843,7 +845,9 @@ class Episode:
         vertices = self.segment_for(path, budget_mm)
         reached, met = [vertices[0]], False
         for (u, v), n in zip(itertools.pairwise(vertices), self._steps(vertices), strict=True):
-            res, apexes = self.world.sense_edge(u, v, n, self.detected)
+            res, apexes = self.world.sense_edge(
+                u, v, n, self.detected, geometry=self.config.sensor.noisy
+            )
             if self._traverse(u, v, n, res, apexes, reached):
                 met = True
                 break

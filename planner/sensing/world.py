@@ -30,8 +30,9 @@ unknown.
 from __future__ import annotations
 
 import itertools
+import math
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -239,6 +240,10 @@ class World:
         self._eval_phi: sparse.csr_matrix | None = None
         self._phi_csc: sparse.csc_matrix | None = None
         self._lock = threading.Lock()
+        # The farthest a point in a cone can be from its apex (its slant length, with
+        # the containment test's tolerance): bounds the tumor points an edge can see.
+        cone = self.cone
+        self._cone_reach_mm = math.sqrt(cone.depth_mm**2 + cone.radius_mm**2 + 1e-9) + 1e-6
         # Lattice and tumor ids seen from the poses along an edge (see sense_edge).
         self._edge_poses: BoundedCache[tuple[int, int, int], _EdgePoses] = BoundedCache(
             EDGE_POSES_CACHE_SIZE
@@ -331,15 +336,17 @@ class World:
         pose, ids = self.lattice.cone_points(self.cone, apexes, axes)
         bounds = np.searchsorted(pose, np.arange(n + 1))
         lattice_ids = [ids[bounds[k] : bounds[k + 1]] for k in range(n)]
+        # Tumor points any of the poses' cones can hold lie within the cone's slant
+        # length of the edge (the apexes run along it): test only those (usually none).
         reach = np.flatnonzero(self.tumor_reachable)
+        near = reach[_within_of_segment(self.tumor_points_mm[reach], a, b, self._cone_reach_mm)]
         tumor_ids = [
-            reach[self.cone.contains(apexes[k], axes[k], self.tumor_points_mm[reach])]
+            near[self.cone.contains(apexes[k], axes[k], self.tumor_points_mm[near])]
             for k in range(n)
         ]
-        depth, lateral = self.look_geometry(apexes, axes, pose, ids)
         counts = np.array([len(x) for x in lattice_ids], dtype=np.int64)
         return _EdgePoses(
-            apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids, depth, lateral, counts
+            apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids, axes, pose, counts
         )
 
     def look_geometry(
@@ -404,12 +411,14 @@ class World:
         return (1.0 - miss) * (1.0 - s.lateral_falloff * lateral_fraction**2)
 
     def sense_edge(
-        self, u: int, v: int, n: int, detected: NDArray[np.bool_]
+        self, u: int, v: int, n: int, detected: NDArray[np.bool_], *, geometry: bool = True
     ) -> tuple[SensingResult, NDArray[np.float64]]:
         """Sense at the ``n`` poses ``t = 1/n … 1`` travelling from ``u`` to ``v``:
         what :meth:`sense` returns at those poses, from the edge cache. ``detected``
-        marks the tumor points already detected (not reported again). Returns the
-        result and the poses' apexes (n, 3)."""
+        marks the tumor points already detected (not reported again). ``geometry``:
+        fill the looks' depth and lateral fractions (a noisy sensor needs them; they
+        are computed on first use per edge, so a noiseless episode never pays for
+        them). Returns the result and the poses' apexes (n, 3)."""
         poses = self.edge_poses(u, v, n)
         new = detected.copy()
         hits: list[NDArray[np.int64]] = []
@@ -417,11 +426,12 @@ class World:
             ids = ids[~new[ids]]
             new[ids] = True
             hits.append(ids)
+        depth, lateral = poses.fractions(self) if geometry else (None, None)
         res = SensingResult(
             observed=poses.observed,
             tumor_hits=hits,
-            depth_fraction=poses.depth_fraction,
-            lateral_fraction=poses.lateral_fraction,
+            depth_fraction=depth,
+            lateral_fraction=lateral,
             looks_per_pose=poses.looks_per_pose,
         )
         return res, poses.apexes
@@ -465,11 +475,33 @@ class _EdgePoses:
     observed: NDArray[np.int64]
     lattice_ids: list[NDArray[np.int64]]
     tumor_ids: list[NDArray[np.int64]]
-    #: Per look (aligned with ``observed``): depth / sensor depth, and distance from the
-    #: axis / cone radius at that depth (geometry only; readings are drawn per look).
-    depth_fraction: NDArray[np.float64]
-    lateral_fraction: NDArray[np.float64]
+    #: The poses' unit axes (n, 3), and each look's pose (aligned with ``observed``).
+    axes: NDArray[np.float64]
+    pose: NDArray[np.int64]
     looks_per_pose: NDArray[np.int64]
+    _fractions: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(
+        default_factory=dict, repr=False, compare=False
+    )
+
+    def fractions(self, world: World) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Per look: depth / sensor depth, and distance from the axis / cone radius at
+        that depth (:meth:`World.look_geometry`; geometry only, computed once)."""
+        got = self._fractions.get("looks")
+        if got is None:
+            got = world.look_geometry(self.apexes, self.axes, self.pose, self.observed)
+            self._fractions["looks"] = got
+        return got
+
+
+def _within_of_segment(
+    points: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64], radius: float
+) -> NDArray[np.bool_]:
+    """Which ``points`` lie within ``radius`` of the segment ``a``–``b``."""
+    d = b - a
+    dd = float(d @ d)
+    t = np.zeros(len(points)) if dd == 0.0 else np.clip((points - a) @ d / dd, 0.0, 1.0)
+    gap = points - (a + t[:, None] * d)
+    return np.einsum("ij,ij->i", gap, gap) <= radius * radius
 
 
 _WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)
