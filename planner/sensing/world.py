@@ -244,6 +244,8 @@ class World:
         # the containment test's tolerance): bounds the tumor points an edge can see.
         cone = self.cone
         self._cone_reach_mm = math.sqrt(cone.depth_mm**2 + cone.radius_mm**2 + 1e-9) + 1e-6
+        self._tumor_tree: cKDTree | None = None  # of the reachable tumor points (lazy)
+        self._reach_ids = np.zeros(0, dtype=np.int64)
         # Lattice and tumor ids seen from the poses along an edge (see sense_edge).
         self._edge_poses: BoundedCache[tuple[int, int, int], _EdgePoses] = BoundedCache(
             EDGE_POSES_CACHE_SIZE
@@ -338,16 +340,34 @@ class World:
         lattice_ids = [ids[bounds[k] : bounds[k + 1]] for k in range(n)]
         # Tumor points any of the poses' cones can hold lie within the cone's slant
         # length of the edge (the apexes run along it): test only those (usually none).
-        reach = np.flatnonzero(self.tumor_reachable)
-        near = reach[_within_of_segment(self.tumor_points_mm[reach], a, b, self._cone_reach_mm)]
-        tumor_ids = [
-            near[self.cone.contains(apexes[k], axes[k], self.tumor_points_mm[near])]
-            for k in range(n)
-        ]
+        near = self._tumor_points_near(a, b)
+        if len(near):
+            tumor_ids = [
+                near[self.cone.contains(apexes[k], axes[k], self.tumor_points_mm[near])]
+                for k in range(n)
+            ]
+        else:
+            tumor_ids = [near] * n
         counts = np.array([len(x) for x in lattice_ids], dtype=np.int64)
         return _EdgePoses(
             apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids, axes, pose, counts
         )
+
+    def _tumor_points_near(
+        self, a: NDArray[np.float64], b: NDArray[np.float64]
+    ) -> NDArray[np.int64]:
+        """The reachable tumor point ids (ascending) within a cone's slant length of the
+        segment ``a``–``b``: a ball query of a k-d tree, then the exact distance."""
+        if self._tumor_tree is None:
+            self._reach_ids = np.flatnonzero(self.tumor_reachable)
+            self._tumor_tree = cKDTree(self.tumor_points_mm[self._reach_ids])
+        reach = self._reach_ids
+        if not len(reach):
+            return reach
+        half = 0.5 * float(np.linalg.norm(b - a))
+        found = self._tumor_tree.query_ball_point(0.5 * (a + b), self._cone_reach_mm + half)
+        cand = reach[np.sort(np.asarray(found, dtype=np.int64))]
+        return cand[_within_of_segment(self.tumor_points_mm[cand], a, b, self._cone_reach_mm)]
 
     def look_geometry(
         self,
