@@ -21,7 +21,6 @@ import os
 import pickle
 import signal
 import sys
-import threading
 import time
 import traceback
 import uuid
@@ -30,22 +29,9 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from anatomap.service.workerproc import watch_parent
+
 __all__ = ["main"]
-
-_PARENT_CHECK_S = 0.5
-
-
-def _watch_parent(server_pid: int) -> None:
-    if os.getppid() != server_pid:
-        os._exit(0)
-
-    def watch() -> None:
-        while True:
-            time.sleep(_PARENT_CHECK_S)
-            if os.getppid() != server_pid:
-                os._exit(0)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 class Host:
@@ -172,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = sys.argv[1:] if argv is None else argv
     fd_in, fd_out = int(args[0]), int(args[1])
-    _watch_parent(int(os.environ.get("ANATOMAP_SERVER_PID", os.getppid())))
+    watch_parent(int(os.environ.get("ANATOMAP_SERVER_PID", os.getppid())))
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -15,11 +16,26 @@ from anatomap.service.jobfiles import JobFiles
 from anatomap.service.jobstore import JobStore
 from anatomap.service.mcaplog import size_path
 
-__all__ = ["mcap_tail", "sse_events"]
+__all__ = ["last_event_after", "mcap_tail", "sse_events", "sse_frame"]
 
 _DB_CHECK_EVERY_S = 2.0
 _KEEPALIVE_S = 15.0
 _DISCONNECT_CHECK_S = 1.0
+
+
+_EVENT_ID = re.compile(r"[0-9]{1,18}")
+
+
+def last_event_after(last_event_id: str | None) -> int:
+    """The event id to resume after; anything but ASCII digits (Unicode digits, signs,
+    huge numbers, garbage) means "from the start", as the SSE spec treats bad ids."""
+    text = (last_event_id or "").strip()
+    return int(text) if _EVENT_ID.fullmatch(text) else -1
+
+
+def sse_frame(event_id: int | None, event: dict[str, Any]) -> bytes:
+    """One event as ``text/event-stream`` bytes (its ``type`` as the SSE event name)."""
+    return _frame(event_id, event)
 
 
 def _frame(event_id: int | None, event: dict[str, Any]) -> bytes:

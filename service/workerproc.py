@@ -30,17 +30,16 @@ import threading
 import time
 from typing import Any
 
-__all__ = ["main"]
+__all__ = ["main", "watch_parent"]
 
 _PARENT_CHECK_S = 0.5
 
 
-def _die_with_parent(server_pid: int) -> None:
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if os.getppid() != server_pid:  # the server died before the request took effect
+def watch_parent(server_pid: int) -> None:
+    """Exit now if the parent is no longer the server ``server_pid`` (it died before
+    this process got going), and from a daemon thread the moment it changes. The
+    session processes (:mod:`anatomap.service.sessionproc`) use it too."""
+    if os.getppid() != server_pid:
         os._exit(0)
 
     def watch() -> None:
@@ -50,6 +49,14 @@ def _die_with_parent(server_pid: int) -> None:
                 os._exit(0)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _die_with_parent(server_pid: int) -> None:
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    watch_parent(server_pid)  # also catches a server killed before the request took effect
 
 
 def _limit_memory(megabytes: int) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import re
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
@@ -15,7 +14,7 @@ from anatomap.service.jobfiles import JOB_ID_PATTERN, JobFiles
 from anatomap.service.jobs_service import cancel, enqueue, get_job, public_job, sense_params
 from anatomap.service.jobstore import Job, JobStore
 from anatomap.service.models import INVALID_INPUT, JobCreate, JobList, JobPublic
-from anatomap.service.streams import mcap_tail, sse_events
+from anatomap.service.streams import last_event_after, mcap_tail, sse_events
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID_INPUT)
 
@@ -98,16 +97,6 @@ def cancel_job(
     return public_job(settings, job)
 
 
-_EVENT_ID = re.compile(r"[0-9]{1,18}")
-
-
-def _after(last_event_id: str | None) -> int:
-    """The event id to resume after; anything but ASCII digits (Unicode digits, signs,
-    huge numbers, garbage) means "from the start", as the SSE spec treats bad ids."""
-    text = (last_event_id or "").strip()
-    return int(text) if _EVENT_ID.fullmatch(text) else -1
-
-
 _SSE_DOC = {
     200: {
         "description": "``text/event-stream``: ``state`` and ``iteration`` events, JSON data",
@@ -132,7 +121,7 @@ async def job_events(
         files,
         store,
         job.id,
-        _after(last_event_id),
+        last_event_after(last_event_id),
         settings.poll_interval_s,
         disconnected=request.is_disconnected,
     )

@@ -23,7 +23,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Request, Response
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, StreamingResponse
-from fastapi.sse import KEEPALIVE_COMMENT, format_sse_event
+from fastapi.sse import KEEPALIVE_COMMENT
 
 from anatomap.planner.budget import WorkLimitExceeded
 from anatomap.planner.errors import ConfigError
@@ -44,6 +44,7 @@ from anatomap.service.sessions_models import (
     SessionStep,
 )
 from anatomap.service.settings import Settings
+from anatomap.service.streams import last_event_after, sse_frame
 
 __all__ = ["extend_openapi", "router"]
 
@@ -236,36 +237,34 @@ async def delete_session(
     return {"id": session_id, "state": "deleted"}
 
 
-_EVENT_ID_DIGITS = 18
 _KEEPALIVE_S = 15.0
-
-
-def _after(last_event_id: str | None) -> int:
-    text = (last_event_id or "").strip()
-    ok = text.isascii() and text.isdigit() and len(text) <= _EVENT_ID_DIGITS
-    return int(text) if ok else -1
+_DISCONNECT_CHECK_S = 1.0
 
 
 async def _sse(
     path: Path, after: int, poll_s: float, disconnected: Callable[[], Awaitable[bool]]
 ) -> AsyncIterator[bytes]:
+    """A session's event log as SSE until its ``done``/``deleted`` state or until the
+    session's folder is gone; the disconnect check runs about once a second, as for
+    jobs (:func:`anatomap.service.streams.sse_events`)."""
     tail = EventTail(path, after)
-    quiet = 0.0
+    quiet = since_check = 0.0
     while True:
         events = await asyncio.to_thread(tail.poll)
         for event_id, event in events:
-            yield format_sse_event(
-                data_str=json.dumps(event, separators=(",", ":")),
-                event=str(event.get("type", "message")),
-                id=str(event_id),
-            )
+            yield sse_frame(event_id, event)
             if event.get("type") == "state" and event.get("state") in ("done", "deleted"):
                 return
         if events:
-            quiet = 0.0
+            quiet = since_check = 0.0
             continue
-        if await disconnected() or not path.parent.exists():
+        if not path.parent.exists():
             return
+        since_check += poll_s
+        if since_check >= _DISCONNECT_CHECK_S:
+            since_check = 0.0
+            if await disconnected():
+                return
         quiet += poll_s
         if quiet >= _KEEPALIVE_S:
             quiet = 0.0
@@ -294,7 +293,10 @@ async def session_events(
     ``iteration`` event per observation; ids are line numbers (``Last-Event-ID``)."""
     d = await asyncio.to_thread(_exists, settings, session_id)
     body = _sse(
-        d / "events.jsonl", _after(last_event_id), settings.poll_interval_s, request.is_disconnected
+        d / "events.jsonl",
+        last_event_after(last_event_id),
+        settings.poll_interval_s,
+        request.is_disconnected,
     )
     return StreamingResponse(
         body,
