@@ -15,8 +15,9 @@ Files, under ``<data_dir>/sessions/<id>/``:
                       method, config, seed, start vertex, start reading); written atomically
 ``observations.jsonl``  the observation log, the session's source of truth: one fsync'd
                       line per applied observation (its ``seq``, the body's sha256, the
-                      normalised readings: lattice ids and labels or probabilities per pose, the deviation
-                      vertex), appended before the answer is sent; a torn last line is cut
+                      normalised readings: lattice ids and labels or probabilities per
+                      pose, the deviation vertex), appended before the answer is sent; a
+                      torn last line is cut
 ``events.jsonl``      SSE events (``state``, ``iteration``), as for jobs
 ``log.mcap``          the Foxglove log (the job channels), rewritten when a session is
                       rebuilt; ``.size`` sidecar while it is open
