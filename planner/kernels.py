@@ -10,6 +10,7 @@ process pays the compile once per installation.
 from __future__ import annotations
 
 import heapq
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -17,11 +18,21 @@ from numpy.typing import NDArray
 
 __all__ = [
     "astar_csr",
+    "cell_incidence",
+    "cells_max",
     "cone_lattice_hits",
     "csc_columns_matvec",
+    "csr_add_block",
+    "csr_block",
+    "csr_matmat",
+    "csr_matvec",
+    "csr_plus_csr",
     "csr_row_max",
+    "csr_row_max_cells",
     "csr_rows_dot",
     "csr_rows_union",
+    "csr_scatter_add_block",
+    "pcg_csr",
     "rbf_support",
 ]
 
@@ -65,6 +76,154 @@ def csr_row_max(
     which = np.arange(len(ptr) - 1) if rows is None else np.asarray(rows, dtype=np.int64)
     return _csr_rows_max(
         ptr, np.asarray(indices), np.ascontiguousarray(values, dtype=np.float64), which
+    )
+
+
+@njit(cache=True, nogil=True)
+def _cell_incidence(
+    indptr: NDArray[np.int32],
+    indices: NDArray[np.int32],
+    point_cell: NDArray[np.int64],
+    cell_size: NDArray[np.int64],
+) -> tuple[
+    NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]
+]:  # pragma: no cover - compiled
+    n_rows = indptr.shape[0] - 1
+    nnz = indices.shape[0]
+    count = np.zeros(cell_size.shape[0], dtype=np.int64)
+    taken = np.zeros(cell_size.shape[0], dtype=np.bool_)
+    full_ptr = np.zeros(n_rows + 1, dtype=np.int64)
+    rest_ptr = np.zeros(n_rows + 1, dtype=np.int64)
+    full = np.empty(nnz, dtype=np.int64)
+    rest = np.empty(nnz, dtype=np.int64)
+    nf = 0
+    nr = 0
+    for r in range(n_rows):
+        a, b = indptr[r], indptr[r + 1]
+        for k in range(a, b):
+            count[point_cell[indices[k]]] += 1
+        for k in range(a, b):
+            p = indices[k]
+            c = point_cell[p]
+            if count[c] == cell_size[c]:
+                if not taken[c]:
+                    taken[c] = True
+                    full[nf] = c
+                    nf += 1
+            else:
+                rest[nr] = p
+                nr += 1
+        for k in range(a, b):
+            c = point_cell[indices[k]]
+            count[c] = 0
+            taken[c] = False
+        full_ptr[r + 1] = nf
+        rest_ptr[r + 1] = nr
+    return full_ptr, full[:nf].copy(), rest_ptr, rest[:nr].copy()
+
+
+def cell_incidence(
+    indptr: NDArray[np.integer],
+    indices: NDArray[np.integer],
+    point_cell: NDArray[np.integer],
+    n_cells: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """Split each row of a CSR pattern over points into the *cells* it covers whole and
+    the points it holds of the other cells: ``(full_ptr, full_cells, rest_ptr,
+    rest_points)``, two CSR patterns with the rows of the input (``point_cell``: each
+    point's cell, ``0 … n_cells − 1``). A row's points are exactly the points of its
+    full cells plus its rest points (rows must not repeat a point)."""
+    cell = np.asarray(point_cell, dtype=np.int64)
+    size = np.bincount(cell, minlength=int(n_cells)).astype(np.int64)
+    return _cell_incidence(np.asarray(indptr), np.asarray(indices), cell, size)
+
+
+@njit(cache=True, nogil=True)
+def _cells_max(
+    cell_ptr: NDArray[np.int64], cell_points: NDArray[np.int64], values: NDArray[np.float64]
+) -> NDArray[np.float64]:  # pragma: no cover - compiled
+    n = cell_ptr.shape[0] - 1
+    out = np.empty(n)
+    for c in range(n):
+        a, b = cell_ptr[c], cell_ptr[c + 1]
+        best = values[cell_points[a]]
+        for k in range(a + 1, b):
+            v = values[cell_points[k]]
+            if v > best:
+                best = v
+        out[c] = best
+    return out
+
+
+def cells_max(
+    cell_ptr: NDArray[np.integer], cell_points: NDArray[np.integer], values: NDArray[np.floating]
+) -> NDArray[np.float64]:
+    """The max of ``values`` over each cell's points (cells as a CSR pattern; none
+    empty)."""
+    return _cells_max(
+        np.asarray(cell_ptr, dtype=np.int64),
+        np.asarray(cell_points, dtype=np.int64),
+        np.ascontiguousarray(values, dtype=np.float64),
+    )
+
+
+@njit(cache=True, nogil=True)
+def _csr_row_max_cells(
+    full_ptr: NDArray[np.int64],
+    full_cells: NDArray[np.int64],
+    cell_max: NDArray[np.float64],
+    rest_ptr: NDArray[np.int64],
+    rest_points: NDArray[np.int64],
+    values: NDArray[np.float64],
+    rows: NDArray[np.int64],
+) -> NDArray[np.float64]:  # pragma: no cover - compiled
+    out = np.zeros(rows.shape[0])
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        a, b = full_ptr[r], full_ptr[r + 1]
+        c, d = rest_ptr[r], rest_ptr[r + 1]
+        if a < b:
+            best = cell_max[full_cells[a]]
+            a += 1
+        elif c < d:
+            best = values[rest_points[c]]
+            c += 1
+        else:
+            continue
+        for k in range(a, b):
+            v = cell_max[full_cells[k]]
+            if v > best:
+                best = v
+        for k in range(c, d):
+            v = values[rest_points[k]]
+            if v > best:
+                best = v
+        out[i] = best
+    return out
+
+
+def csr_row_max_cells(
+    full_ptr: NDArray[np.int64],
+    full_cells: NDArray[np.int64],
+    cell_max: NDArray[np.float64],
+    rest_ptr: NDArray[np.int64],
+    rest_points: NDArray[np.int64],
+    values: NDArray[np.floating],
+    rows: NDArray[np.integer] | None = None,
+) -> NDArray[np.float64]:
+    """:func:`csr_row_max` of a pattern split by :func:`cell_incidence`: each row's max
+    over its full cells' maxima (``cell_max``, from :func:`cells_max` of the same
+    ``values``) and its rest points — the same numbers (a max is exact in any order),
+    reading about half the entries on a 2 × 2 × 2 split of a cone incidence."""
+    which = np.arange(len(full_ptr) - 1) if rows is None else np.asarray(rows, dtype=np.int64)
+    return _csr_row_max_cells(
+        full_ptr,
+        full_cells,
+        np.ascontiguousarray(cell_max, dtype=np.float64),
+        rest_ptr,
+        rest_points,
+        np.ascontiguousarray(values, dtype=np.float64),
+        which,
     )
 
 
@@ -409,4 +568,450 @@ def rbf_support(
         np.ascontiguousarray(spacing_mm, dtype=np.float64),
         np.asarray(shape, dtype=np.int64),
         float(cut_mm) * float(cut_mm),
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Sparse products and sums in scipy's own order (``scipy.sparse._sparsetools``), so the
+# local map update can drop scipy's per-call overhead and keep every bit of its results.
+
+
+@njit(cache=True, nogil=True)
+def _csr_matmat(
+    n_col: int,
+    ap: NDArray[np.int64],
+    aj: NDArray[np.int64],
+    ax: NDArray[np.float64],
+    bp: NDArray[np.int64],
+    bj: NDArray[np.int64],
+    bx: NDArray[np.float64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:  # pragma: no cover
+    n_row = ap.shape[0] - 1
+    bound = 0
+    for jj in range(ap[n_row]):
+        j = aj[jj]
+        bound += bp[j + 1] - bp[j]
+    cp = np.zeros(n_row + 1, dtype=np.int64)
+    cj = np.empty(bound, dtype=np.int64)
+    cx = np.empty(bound, dtype=np.float64)
+    nxt = np.full(n_col, -1, dtype=np.int64)
+    sums = np.zeros(n_col)
+    nnz = 0
+    for i in range(n_row):
+        head = -2
+        length = 0
+        for jj in range(ap[i], ap[i + 1]):
+            j = aj[jj]
+            v = ax[jj]
+            for kk in range(bp[j], bp[j + 1]):
+                k = bj[kk]
+                sums[k] += v * bx[kk]
+                if nxt[k] == -1:
+                    nxt[k] = head
+                    head = k
+                    length += 1
+        for _ in range(length):
+            if sums[head] != 0:
+                cj[nnz] = head
+                cx[nnz] = sums[head]
+                nnz += 1
+            temp = head
+            head = nxt[head]
+            nxt[temp] = -1
+            sums[temp] = 0.0
+        cp[i + 1] = nnz
+    return cp, cj[:nnz].copy(), cx[:nnz].copy()
+
+
+def csr_matmat(
+    a: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    b: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    n_col: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """``A @ B`` of CSR ``(indptr, indices, data)`` triples, as scipy's ``csr_matmat``
+    computes it: the same sums in the same order, the same (unsorted) column order per
+    row, exact zeros dropped. Returns the product's ``(indptr, indices, data)``."""
+    return _csr_matmat(int(n_col), *_triple(a), *_triple(b))
+
+
+@njit(cache=True, nogil=True)
+def _canonical(p: NDArray[np.int64], j: NDArray[np.int64]) -> bool:  # pragma: no cover
+    for i in range(p.shape[0] - 1):
+        if p[i] > p[i + 1]:
+            return False
+        for jj in range(p[i] + 1, p[i + 1]):
+            if j[jj] <= j[jj - 1]:
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _csr_plus_csr(
+    skip_zeros: bool,
+    n_col: int,
+    ap: NDArray[np.int64],
+    aj: NDArray[np.int64],
+    ax: NDArray[np.float64],
+    bp: NDArray[np.int64],
+    bj: NDArray[np.int64],
+    bx: NDArray[np.float64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:  # pragma: no cover
+    n_row = ap.shape[0] - 1
+    size = ap[n_row] + bp[n_row]
+    cp = np.zeros(n_row + 1, dtype=np.int64)
+    cj = np.empty(size, dtype=np.int64)
+    cx = np.empty(size, dtype=np.float64)
+    nnz = 0
+    if _canonical(ap, aj) and _canonical(bp, bj):
+        for i in range(n_row):
+            a, a_end, b, b_end = ap[i], ap[i + 1], bp[i], bp[i + 1]
+            while a < a_end and b < b_end:
+                if aj[a] == bj[b]:
+                    r = ax[a] + bx[b]
+                    col = aj[a]
+                    a += 1
+                    b += 1
+                elif aj[a] < bj[b]:
+                    r = ax[a] + 0.0
+                    col = aj[a]
+                    a += 1
+                else:
+                    r = 0.0 + bx[b]
+                    col = bj[b]
+                    b += 1
+                if r != 0:
+                    cj[nnz] = col
+                    cx[nnz] = r
+                    nnz += 1
+            while a < a_end:
+                r = ax[a] + 0.0
+                if r != 0:
+                    cj[nnz] = aj[a]
+                    cx[nnz] = r
+                    nnz += 1
+                a += 1
+            while b < b_end:
+                r = 0.0 + bx[b]
+                if r != 0:
+                    cj[nnz] = bj[b]
+                    cx[nnz] = r
+                    nnz += 1
+                b += 1
+            cp[i + 1] = nnz
+    else:
+        nxt = np.full(n_col, -1, dtype=np.int64)
+        a_row = np.zeros(n_col)
+        b_row = np.zeros(n_col)
+        for i in range(n_row):
+            head = -2
+            length = 0
+            for jj in range(ap[i], ap[i + 1]):
+                j = aj[jj]
+                if skip_zeros and ax[jj] == 0:
+                    continue
+                a_row[j] += ax[jj]
+                if nxt[j] == -1:
+                    nxt[j] = head
+                    head = j
+                    length += 1
+            for jj in range(bp[i], bp[i + 1]):
+                j = bj[jj]
+                b_row[j] += bx[jj]
+                if nxt[j] == -1:
+                    nxt[j] = head
+                    head = j
+                    length += 1
+            for _ in range(length):
+                r = a_row[head] + b_row[head]
+                if r != 0:
+                    cj[nnz] = head
+                    cx[nnz] = r
+                    nnz += 1
+                temp = head
+                head = nxt[head]
+                nxt[temp] = -1
+                a_row[temp] = 0.0
+                b_row[temp] = 0.0
+            cp[i + 1] = nnz
+    return cp, cj[:nnz].copy(), cx[:nnz].copy()
+
+
+def csr_plus_csr(
+    a: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    b: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    n_col: int,
+    *,
+    skip_zeros: bool = False,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """``A + B`` of CSR triples of one shape, as scipy's ``csr_plus_csr``: a sorted merge
+    when both are canonical (sorted, no duplicates), else its linked-list order; exact
+    zeros dropped. ``skip_zeros``: ``A``'s explicit zeros count as absent entries (the
+    result is then scipy's for ``A`` without them, order included)."""
+    return _csr_plus_csr(bool(skip_zeros), int(n_col), *_triple(a), *_triple(b))
+
+
+@njit(cache=True, nogil=True)
+def _csr_block(
+    p: NDArray[np.int64],
+    j: NDArray[np.int64],
+    x: NDArray[np.float64],
+    block: NDArray[np.int64],
+    slot: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:  # pragma: no cover
+    k = block.shape[0]
+    size = 0
+    for i in range(k):
+        size += p[block[i] + 1] - p[block[i]]
+    bp = np.zeros(k + 1, dtype=np.int64)
+    bj = np.empty(size, dtype=np.int64)
+    bx = np.empty(size, dtype=np.float64)
+    nnz = 0
+    for i in range(k):
+        r = block[i]
+        for jj in range(p[r], p[r + 1]):
+            s = slot[j[jj]]
+            if s >= 0:
+                bj[nnz] = s
+                bx[nnz] = x[jj]
+                nnz += 1
+        bp[i + 1] = nnz
+    return bp, bj[:nnz].copy(), bx[:nnz].copy()
+
+
+def csr_block(
+    a: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    block: NDArray[np.int64],
+    slot: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """``A[block][:, block]`` of a canonical CSR triple (``block`` sorted ascending,
+    ``slot[c]`` the position of column ``c`` in ``block``, −1 outside it): canonical,
+    as scipy's fancy indexing gives it."""
+    return _csr_block(*_triple(a), np.asarray(block, dtype=np.int64), slot)
+
+
+@njit(cache=True, nogil=True)
+def _csr_add_block(
+    p: NDArray[np.int64],
+    j: NDArray[np.int64],
+    x: NDArray[np.float64],
+    gp: NDArray[np.int64],
+    gj: NDArray[np.int64],
+    gx: NDArray[np.float64],
+    block: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:  # pragma: no cover
+    n_row = p.shape[0] - 1
+    k = block.shape[0]
+    size = p[n_row] + gp[k]
+    cp = np.zeros(n_row + 1, dtype=np.int64)
+    cj = np.empty(size, dtype=np.int64)
+    cx = np.empty(size, dtype=np.float64)
+    nnz = 0
+    bi = 0
+    for i in range(n_row):
+        a, a_end = p[i], p[i + 1]
+        if bi < k and block[bi] == i:
+            g0, g1 = gp[bi], gp[bi + 1]
+            order = np.argsort(gj[g0:g1])
+            b, b_end = 0, g1 - g0
+            bi += 1
+        else:
+            order = np.zeros(0, dtype=np.int64)
+            g0, b, b_end = 0, 0, 0
+        while a < a_end and b < b_end:
+            gcol = block[gj[g0 + order[b]]]
+            if j[a] == gcol:
+                r = x[a] + gx[g0 + order[b]]
+                col = j[a]
+                a += 1
+                b += 1
+            elif j[a] < gcol:
+                r = x[a] + 0.0
+                col = j[a]
+                a += 1
+            else:
+                r = 0.0 + gx[g0 + order[b]]
+                col = gcol
+                b += 1
+            if r != 0:
+                cj[nnz] = col
+                cx[nnz] = r
+                nnz += 1
+        while a < a_end:
+            r = x[a] + 0.0
+            if r != 0:
+                cj[nnz] = j[a]
+                cx[nnz] = r
+                nnz += 1
+            a += 1
+        while b < b_end:
+            r = 0.0 + gx[g0 + order[b]]
+            if r != 0:
+                cj[nnz] = block[gj[g0 + order[b]]]
+                cx[nnz] = r
+                nnz += 1
+            b += 1
+        cp[i + 1] = nnz
+    return cp, cj[:nnz].copy(), cx[:nnz].copy()
+
+
+def csr_add_block(
+    a: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    gain: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    block: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """``A + E`` for canonical CSR ``A`` (M × M) and ``E`` the (k × k) CSR ``gain``
+    embedded at rows and columns ``block`` (sorted, distinct; ``gain``'s columns in
+    any order, no duplicates): what scipy gives for ``A + csr_matrix((g.data,
+    (block[g.row], block[g.col])))`` — a canonical result, zeros dropped."""
+    return _csr_add_block(*_triple(a), *_triple(gain), np.asarray(block, dtype=np.int64))
+
+
+def _triple(
+    m: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+) -> tuple[Any, Any, NDArray[np.float64]]:
+    p, j, x = m  # integer arrays as they are (int32 or int64: compiled per type)
+    return (np.asarray(p), np.asarray(j), np.ascontiguousarray(x, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _csr_scatter_add_block(
+    p: NDArray[np.int64],
+    j: NDArray[np.int64],
+    x: NDArray[np.float64],
+    gp: NDArray[np.int64],
+    gj: NDArray[np.int64],
+    gx: NDArray[np.float64],
+    block: NDArray[np.int64],
+    where: NDArray[np.int64],
+) -> bool:  # pragma: no cover - compiled
+    k = block.shape[0]
+    for i in range(k):  # first check that the pattern holds every entry
+        r = block[i]
+        for jj in range(p[r], p[r + 1]):
+            where[j[jj]] = jj
+        ok = True
+        for g in range(gp[i], gp[i + 1]):
+            if where[block[gj[g]]] < 0:
+                ok = False
+                break
+        for jj in range(p[r], p[r + 1]):
+            where[j[jj]] = -1
+        if not ok:
+            return False
+    for i in range(k):
+        r = block[i]
+        for jj in range(p[r], p[r + 1]):
+            where[j[jj]] = jj
+        for g in range(gp[i], gp[i + 1]):
+            x[where[block[gj[g]]]] += gx[g]
+        for jj in range(p[r], p[r + 1]):
+            where[j[jj]] = -1
+    return True
+
+
+def csr_scatter_add_block(
+    a: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    gain: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    block: NDArray[np.int64],
+    where: NDArray[np.int64],
+) -> bool:
+    """In place, ``A.data += E`` for ``E`` the (k × k) CSR ``gain`` embedded at rows and
+    columns ``block``, when ``A``'s pattern (kept with explicit zeros) holds every entry
+    of ``E``; False (``A`` untouched) when it does not. ``where``: scratch, −1 over
+    ``A``'s columns, left so. Each entry is ``a + g`` — with :func:`csr_add_block` the
+    same numbers; only absent entries stay as explicit zeros, which
+    :func:`csr_plus_csr` (``skip_zeros``) then reads as absent."""
+    p, jx, x = a
+    if x.dtype != np.float64 or not x.flags.c_contiguous:
+        raise ValueError("csr_scatter_add_block updates float64 data in place")
+    data: Any = x
+    return bool(
+        _csr_scatter_add_block(np.asarray(p), np.asarray(jx), data, *_triple(gain), block, where)
+    )
+
+
+@njit(cache=True, nogil=True)
+def _matvec(
+    indptr: NDArray[np.int64], indices: NDArray[np.int64], data: NDArray[np.float64], x: NDArray
+) -> NDArray[np.float64]:  # pragma: no cover - compiled
+    n = indptr.shape[0] - 1
+    out = np.zeros(n)
+    for i in range(n):
+        acc = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            acc += data[k] * x[indices[k]]
+        out[i] = acc
+    return out
+
+
+def csr_matvec(
+    a: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    x: NDArray[np.floating],
+) -> NDArray[np.float64]:
+    """``A @ x`` of a CSR triple, each row summed in stored order from 0, as scipy's
+    ``csr_matvec``."""
+    out: NDArray[np.float64] = _matvec(*_triple(a), np.ascontiguousarray(x, dtype=np.float64))
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _pcg_csr(
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.int64],
+    data: NDArray[np.float64],
+    b: NDArray[np.float64],
+    x0: NDArray[np.float64],
+    m_inv: NDArray[np.float64],
+    atol: float,
+    maxiter: int,
+) -> NDArray[np.float64]:  # pragma: no cover - compiled
+    x = x0.copy()
+    r = b - _matvec(indptr, indices, data, x)
+    tol2 = atol * atol
+    if np.dot(r, r) <= tol2:
+        return x
+    z = m_inv * r
+    p = z.copy()
+    rz = np.dot(r, z)
+    for _ in range(maxiter):
+        ap = _matvec(indptr, indices, data, p)
+        alpha = rz / np.dot(p, ap)
+        for i in range(x.shape[0]):
+            x[i] += alpha * p[i]
+        for i in range(r.shape[0]):
+            r[i] -= alpha * ap[i]
+        if np.dot(r, r) <= tol2:
+            break
+        z = m_inv * r
+        rz_new = np.dot(r, z)
+        beta = rz_new / rz
+        for i in range(p.shape[0]):
+            p[i] *= beta
+        for i in range(p.shape[0]):
+            p[i] += z[i]
+        rz = rz_new
+    return x
+
+
+def pcg_csr(
+    a: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.floating]],
+    b: NDArray[np.floating],
+    x0: NDArray[np.floating],
+    m_inv: NDArray[np.floating],
+    atol: float,
+    maxiter: int,
+) -> NDArray[np.float64]:
+    """Jacobi-preconditioned conjugate gradients for the SPD CSR triple ``a`` from
+    ``x0`` until ``‖b − a x‖ ≤ atol``: the operations of
+    :func:`anatomap.planner.mapping.hilbert_map._pcg` in one compiled loop (its
+    mat-vecs in scipy's order, its dot products by the same BLAS ``ddot``, the
+    element-wise updates rounded as numpy rounds them)."""
+    f = np.float64
+    return _pcg_csr(
+        *_triple(a),
+        np.ascontiguousarray(b, dtype=f),
+        np.ascontiguousarray(x0, dtype=f),
+        np.ascontiguousarray(m_inv, dtype=f),
+        float(atol),
+        int(maxiter),
     )

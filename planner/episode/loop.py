@@ -572,11 +572,11 @@ class Episode:
         self._stale = np.zeros(0, dtype=np.int64)
         t1 = time.perf_counter()
         if rows is None:
-            self.g = vertex_values(w.incidence, ei)
+            self.g = vertex_values(w.incidence_cells, ei)
         else:
             verts = w.vertices_seeing(rows)
             g = self.g.copy()
-            g[verts] = vertex_values(w.incidence, ei, verts)
+            g[verts] = vertex_values(w.incidence_cells, ei, verts)
             self.g = g
         t2 = time.perf_counter()
         return (t1 - t0) * 1e3, (t2 - t1) * 1e3

@@ -44,6 +44,7 @@ due to weight uncertainty, ``√(p̄(1 − p̄)(1 − 1/√(1 + π s²/8)))``, w
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -52,7 +53,17 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import cg
 
 from anatomap.planner.config import MapConfig
-from anatomap.planner.kernels import csr_rows_dot, rbf_support
+from anatomap.planner.kernels import (
+    csr_add_block,
+    csr_block,
+    csr_matmat,
+    csr_matvec,
+    csr_plus_csr,
+    csr_rows_dot,
+    csr_scatter_add_block,
+    pcg_csr,
+    rbf_support,
+)
 
 __all__ = ["HilbertMap", "hinge_lattice"]
 
@@ -125,6 +136,66 @@ def _lam(xi: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
+#: The largest coupling pattern (entries) a local coupled map preallocates; beyond it
+#: the precision grows entry by entry (the same numbers, more copying).
+MAX_PATTERN_ENTRIES = 4_000_000
+
+
+@functools.lru_cache(maxsize=8)
+def _coupling_pattern(
+    shape: tuple[int, int, int], spacing: tuple[float, float, float], cut_mm: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+    """Every hinge pair that can share a data point — within ``2 · cut`` of each other
+    (with a margin), their grid offsets within twice the feature window — as a
+    canonical CSR pattern ``(indptr, indices)``; None when larger than
+    :data:`MAX_PATTERN_ENTRIES`."""
+    sp = np.asarray(spacing)
+    half = np.ceil(cut_mm / sp).astype(int)
+    offs = np.stack(
+        np.meshgrid(*[np.arange(-2 * h, 2 * h + 1) for h in half], indexing="ij"), -1
+    ).reshape(-1, 3)
+    offs = offs[np.linalg.norm(offs * sp, axis=1) <= 2.0 * cut_mm * (1 + 1e-9) + 1e-6]
+    m = int(np.prod(shape))
+    if m * len(offs) > MAX_PATTERN_ENTRIES:
+        return None
+    grid = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    nb = grid[:, None, :] + offs[None, :, :]
+    ok = np.all((nb >= 0) & (nb < np.asarray(shape)), axis=2)
+    raveled = np.ravel_multi_index(np.moveaxis(np.where(ok[..., None], nb, 0), 2, 0), shape)
+    flat: NDArray[np.int64] = np.where(ok, raveled, m)  # out of the grid: sorts last, dropped
+    flat.sort(axis=1)
+    counts = ok.sum(axis=1)
+    indptr = np.zeros(m + 1, dtype=np.int64)
+    indptr[1:] = np.cumsum(counts)
+    indices = flat[flat < m].astype(np.int64)
+    indptr.flags.writeable = False
+    indices.flags.writeable = False
+    return indptr, indices
+
+
+def _initial_precision(hmap: HilbertMap, p0: float) -> sparse.csr_matrix:
+    """The prior precision ``p0 · I``. A local coupled map stores it on the coupling
+    pattern (explicit zeros off the diagonal), so each update adds its block in place
+    instead of re-assembling the matrix."""
+    m = hmap.n_hinges
+    c = hmap.config
+    if c.scope == "local" and c.update == "coupled":
+        cut = c.truncate * hmap.length_scale_mm
+        pattern = _coupling_pattern(
+            (int(c.hinges[0]), int(c.hinges[1]), int(c.hinges[2])),
+            (float(hmap.spacing_mm[0]), float(hmap.spacing_mm[1]), float(hmap.spacing_mm[2])),
+            float(cut),
+        )
+        if pattern is not None:
+            indptr, indices = pattern
+            rows = np.repeat(np.arange(m), np.diff(indptr))
+            data = np.where(indices == rows, p0, 0.0)
+            out = sparse.csr_matrix((data, indices, indptr), shape=(m, m), copy=False)
+            out.has_canonical_format = True
+            return out
+    return sparse.identity(m, format="csr") * p0
+
+
 class HilbertMap:
     """Online Bayesian Hilbert map over an axis-aligned box.
 
@@ -153,7 +224,8 @@ class HilbertMap:
         m = self.n_hinges
         self.mean = np.zeros(m)
         p0 = 1.0 / self.config.prior_variance
-        self.precision: sparse.csr_matrix = sparse.identity(m, format="csr") * p0
+        self.precision: sparse.csr_matrix = _initial_precision(self, p0)
+        self._where = np.full(m, -1, dtype=np.int64)  # scratch of the in-place update
         self._diag = np.full(m, p0)
         self._eta = np.zeros(m)
         self._slot = np.full(m, -1, dtype=np.int64)  # hinge -> position in a local block
@@ -255,6 +327,11 @@ class HilbertMap:
     def _update_local(
         self, phi: sparse.csr_matrix, y: NDArray[np.float64], wts: NDArray[np.float64]
     ) -> None:
+        """The block update. Its sparse products and sums run in compiled kernels that
+        reproduce scipy's arithmetic and entry order exactly (:func:`csr_matmat`,
+        :func:`csr_plus_csr`, :func:`csr_block`, :func:`csr_add_block`): the same bits
+        as the scipy formulation ``Φ_Bᵀ diag(λ) Φ_B``, ``P[B][:, B] + G`` and
+        ``P + embed(G)``, without its per-call overhead or the global re-assembly."""
         block = self.touched_block(phi)
         self.last_block = block
         k = len(block)
@@ -263,18 +340,20 @@ class HilbertMap:
         # The new rows in block coordinates (their columns all lie in the block).
         n = phi.shape[0]
         phi_b = sparse.csr_matrix((phi.data, slot[phi.indices], phi.indptr), shape=(n, k))
+        prec = self.precision
+        prior_block = csr_block((prec.indptr, prec.indices, prec.data), block, slot)
         slot[block] = -1
         phi_bt = phi_b.T.tocsr()
+        phi_bt_t = (phi_bt.indptr, phi_bt.indices, phi_bt.data)
         phi_b_sq = sparse.csr_matrix((phi_b.data**2, phi_b.indices, phi_b.indptr), shape=(n, k))
         per_row = np.diff(phi_b.indptr)
-        prior_block = self.precision[block][:, block].tocsr()
         mu0 = self.mean[block]
         rhs = np.asarray(phi_bt @ (wts * (y - 0.5))).ravel()
         self._eta[block] += rhs
         atol = self.config.cg_rtol * float(np.linalg.norm(self._eta))
         diag = self._diag[block]
         delta = np.zeros(k)
-        gain = None
+        gain: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]] | None = None
         for _ in range(self.config.em_iterations):
             mu = mu0 + delta
             a = phi_b @ mu
@@ -284,25 +363,24 @@ class HilbertMap:
                 diag = self._diag[block] + phi_b_sq.T @ lam2
                 delta = (rhs - (diag - self._diag[block]) * mu0) / diag
                 continue
-            scaled = sparse.csr_matrix(
-                (phi_b.data * np.repeat(lam2, per_row), phi_b.indices, phi_b.indptr),
-                shape=phi_b.shape,
-            )
-            gain = (phi_bt @ scaled).tocsr()
-            system = (prior_block + gain).tocsr()
-            diag = system.diagonal()
-            delta = _pcg(system, rhs - gain @ mu0, delta, 1.0 / diag, atol, 500)
+            scaled = phi_b.data * np.repeat(lam2, per_row)
+            gain = csr_matmat(phi_bt_t, (phi_b.indptr, phi_b.indices, scaled), k)
+            sp, sj, sx = csr_plus_csr(prior_block, gain, k, skip_zeros=True)
+            diag = sparse.csr_matrix((sx, sj, sp), shape=(k, k)).diagonal()
+            b = rhs - csr_matvec(gain, mu0)
+            delta = pcg_csr((sp, sj, sx), b, delta, 1.0 / diag, atol, 500)
         self.mean[block] = mu0 + delta
         self._diag[block] = diag
         if self.config.update == "diagonal":
             self.precision = sparse.diags(self._diag, format="csr")
             return
         assert gain is not None
-        g = gain.tocoo()
-        embedded = sparse.csr_matrix(
-            (g.data, (block[g.row], block[g.col])), shape=(self.n_hinges, self.n_hinges)
-        )
-        self.precision = (self.precision + embedded).tocsr()
+        if csr_scatter_add_block((prec.indptr, prec.indices, prec.data), gain, block, self._where):
+            return  # added in place: the coupling pattern held every entry
+        pp, pj, px = csr_add_block((prec.indptr, prec.indices, prec.data), gain, block)
+        m = self.n_hinges
+        self.precision = sparse.csr_matrix((px, pj, pp), shape=(m, m))
+        self.precision.has_canonical_format = True
 
     # ------------------------------------------------------------------ predict
     def logit_moments(

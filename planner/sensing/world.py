@@ -44,6 +44,7 @@ from anatomap.planner.config import EpisodeConfig, SensorConfig
 from anatomap.planner.geometry.cone import Cone, LatticeIndex
 from anatomap.planner.geometry.points import lattice_points
 from anatomap.planner.kernels import csr_rows_union
+from anatomap.planner.mapping.acquisition import CellIncidence
 from anatomap.planner.mapping.hilbert_map import HilbertMap
 from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Scenario, Workspace
 from anatomap.planner.search import Graph
@@ -140,6 +141,7 @@ class SensingGeometry:
         self.query_points_mm = query_points_mm
         self.incidence = incidence
         self._incidence_csc: sparse.csc_matrix | None = None
+        self._incidence_cells: CellIncidence | None = None
         self._distance_matrix: sparse.csr_matrix | None = None
         self._lock = threading.Lock()
 
@@ -150,6 +152,19 @@ class SensingGeometry:
             if self._incidence_csc is None:
                 self._incidence_csc = self.incidence.tocsc()
             return self._incidence_csc
+
+    @property
+    def incidence_cells(self) -> CellIncidence:
+        """``incidence`` split over 2 × 2 × 2 lattice cells, for exact cone maxima
+        reading about half the entries (built once; see :class:`CellIncidence`)."""
+        with self._lock:
+            if self._incidence_cells is None:
+                ids = self.lattice.ids
+                where = np.argwhere(ids >= 0)
+                grid = np.zeros((len(self.query_points_mm), 3), dtype=np.int64)
+                grid[ids[ids >= 0]] = where
+                self._incidence_cells = CellIncidence.build(self.incidence, grid)
+            return self._incidence_cells
 
     @property
     def distance_matrix(self) -> sparse.csr_matrix:
@@ -266,6 +281,10 @@ class World:
     @property
     def incidence_csc(self) -> sparse.csc_matrix:
         return self.geometry.incidence_csc
+
+    @property
+    def incidence_cells(self) -> CellIncidence:
+        return self.geometry.incidence_cells
 
     @property
     def tumor_phi(self) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
