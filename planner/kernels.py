@@ -20,7 +20,9 @@ __all__ = [
     "astar_csr",
     "cell_incidence",
     "cells_max",
+    "chunk_candidates",
     "cone_lattice_hits",
+    "cone_point_hits",
     "csc_columns_matvec",
     "csr_add_block",
     "csr_block",
@@ -32,6 +34,7 @@ __all__ = [
     "csr_rows_dot",
     "csr_rows_union",
     "csr_scatter_add_block",
+    "first_looks",
     "pcg_csr",
     "rbf_support",
 ]
@@ -1014,4 +1017,161 @@ def pcg_csr(
         np.ascontiguousarray(m_inv, dtype=f),
         float(atol),
         int(maxiter),
+    )
+
+
+@njit(cache=True, nogil=True)
+def _cone_point_hits(
+    points: NDArray[np.float64],
+    cand: NDArray[np.int64],
+    apexes: NDArray[np.float64],
+    axes: NDArray[np.float64],
+    depth: float,
+    tan_half: float,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:  # pragma: no cover - compiled
+    n_pose = apexes.shape[0]
+    ptr = np.zeros(n_pose + 1, dtype=np.int64)
+    out = np.empty(n_pose * cand.shape[0], dtype=np.int64)
+    k = 0
+    for b in range(n_pose):
+        a0, a1, a2 = apexes[b, 0], apexes[b, 1], apexes[b, 2]
+        x0, x1, x2 = axes[b, 0], axes[b, 1], axes[b, 2]
+        for i in range(cand.shape[0]):
+            c = cand[i]
+            v0 = points[c, 0] - a0
+            v1 = points[c, 1] - a1
+            v2 = points[c, 2] - a2
+            t = v0 * x0 + v1 * x1 + v2 * x2
+            if t < 0.0 or t > depth:
+                continue
+            lim = t * tan_half
+            if (v0 * v0 + v1 * v1 + v2 * v2) - t * t <= lim * lim + 1e-9:
+                out[k] = c
+                k += 1
+        ptr[b + 1] = k
+    return ptr, out[:k].copy()
+
+
+def cone_point_hits(
+    points_mm: NDArray[np.floating],
+    candidates: NDArray[np.integer],
+    apexes_mm: NDArray[np.floating],
+    axes: NDArray[np.floating],
+    *,
+    depth_mm: float,
+    tan_half_angle: float,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Which ``candidates`` (ids into ``points_mm``) lie in the cone at each pose:
+    ``(ptr, ids)``, pose ``k``'s ids ``ids[ptr[k]:ptr[k + 1]]`` in the candidates' order.
+    The test of :meth:`anatomap.planner.geometry.cone.Cone.contains` (``0 ≤ t ≤ depth``,
+    ``|v|² − t² ≤ (t tan)² + 1e-9``), one compiled pass over poses × candidates."""
+    return _cone_point_hits(
+        np.ascontiguousarray(points_mm, dtype=np.float64),
+        np.ascontiguousarray(candidates, dtype=np.int64),
+        np.ascontiguousarray(apexes_mm, dtype=np.float64),
+        np.ascontiguousarray(axes, dtype=np.float64),
+        float(depth_mm),
+        float(tan_half_angle),
+    )
+
+
+@njit(cache=True, nogil=True)
+def _chunk_candidates(
+    ptr: NDArray[np.int64],
+    ids: NDArray[np.int64],
+    centres: NDArray[np.float64],
+    radii: NDArray[np.float64],
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    reach: float,
+) -> NDArray[np.int64]:  # pragma: no cover - compiled
+    d0, d1, d2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    n = 0
+    take = np.zeros(centres.shape[0], dtype=np.bool_)
+    for c in range(centres.shape[0]):
+        e0, e1, e2 = centres[c, 0] - a[0], centres[c, 1] - a[1], centres[c, 2] - a[2]
+        t = 0.0 if dd == 0.0 else min(1.0, max(0.0, (e0 * d0 + e1 * d1 + e2 * d2) / dd))
+        g0, g1, g2 = e0 - t * d0, e1 - t * d1, e2 - t * d2
+        lim = reach + radii[c] + 1e-6
+        if g0 * g0 + g1 * g1 + g2 * g2 <= lim * lim:
+            take[c] = True
+            n += ptr[c + 1] - ptr[c]
+    out = np.empty(n, dtype=np.int64)
+    k = 0
+    for c in range(centres.shape[0]):
+        if take[c]:
+            for j in range(ptr[c], ptr[c + 1]):
+                out[k] = ids[j]
+                k += 1
+    out.sort()
+    return out
+
+
+def chunk_candidates(
+    ptr: NDArray[np.int64],
+    ids: NDArray[np.int64],
+    centres: NDArray[np.float64],
+    radii: NDArray[np.float64],
+    a: NDArray[np.floating],
+    b: NDArray[np.floating],
+    reach_mm: float,
+) -> NDArray[np.int64]:
+    """The ids (sorted) of the point chunks — chunk ``c``: ``ids[ptr[c]:ptr[c + 1]]``,
+    all within ``radii[c]`` of ``centres[c]`` — whose ball comes within ``reach_mm``
+    (+1e-6) of the segment ``a``–``b``: a superset of the points within ``reach_mm``
+    of it."""
+    return _chunk_candidates(
+        ptr,
+        ids,
+        centres,
+        radii,
+        np.ascontiguousarray(a, dtype=np.float64),
+        np.ascontiguousarray(b, dtype=np.float64),
+        float(reach_mm),
+    )
+
+
+@njit(cache=True, nogil=True)
+def _first_looks(
+    seen: NDArray[np.int64],
+    readings: NDArray[np.float64],
+    observed: NDArray[np.bool_],
+    first: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:  # pragma: no cover - compiled
+    n = 0
+    for i in range(seen.shape[0]):
+        q = seen[i]
+        if not observed[q] and first[q] < 0:
+            first[q] = i
+            n += 1
+    ids = np.empty(n, dtype=np.int64)
+    k = 0
+    for i in range(seen.shape[0]):
+        q = seen[i]
+        if first[q] == i:
+            ids[k] = q
+            k += 1
+    ids.sort()
+    vals = np.empty(n)
+    for k in range(n):
+        vals[k] = readings[first[ids[k]]]
+        first[ids[k]] = -1
+    return ids, vals
+
+
+def first_looks(
+    seen: NDArray[np.integer],
+    readings: NDArray[np.floating],
+    observed: NDArray[np.bool_],
+    scratch: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The points of ``seen`` not yet ``observed``, sorted, each with the reading of its
+    first look: ``np.unique(seen, return_index=True)`` restricted to the unobserved.
+    ``scratch``: −1 over the points, left so."""
+    return _first_looks(
+        np.ascontiguousarray(seen, dtype=np.int64),
+        np.ascontiguousarray(readings, dtype=np.float64),
+        observed,
+        scratch,
     )

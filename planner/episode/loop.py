@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.errors import ConfigError
+from anatomap.planner.kernels import csc_columns_matvec, first_looks
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
 from anatomap.planner.mapping.information import unobserved_weights
 from anatomap.planner.metrics import auprc
@@ -258,6 +259,7 @@ class Episode:
         self.start = start
         self.map = world.new_map()
         self.observed = np.zeros(len(world.query_points_mm), dtype=bool)
+        self._first_scratch = np.full(len(world.query_points_mm), -1, dtype=np.int64)
         #: Observations not yet in the map: (lattice ids, soft labels, weights) batches.
         self.pending: list[tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]] = []
         self.detected = np.zeros(len(world.tumor_points_mm), dtype=bool)
@@ -392,17 +394,18 @@ class Episode:
         the travel from the previous pose under per-mm evidence.
         """
         seen = np.asarray(res.observed, dtype=np.int64)
-        if res.readings is not None:
+        if res.readings is not None:  # reported: check them
             readings = np.asarray(res.readings, dtype=np.float64)
-        else:
+            if readings.shape != seen.shape:
+                raise ValueError(f"readings: {readings.size} values for {len(seen)} looks")
+            if len(readings) and not bool(np.all((readings >= 0.0) & (readings <= 1.0))):
+                raise ValueError("readings: tumor probabilities must lie in [0, 1]")
+        else:  # drawn by the world's sensor: one per look, in [0, 1] by construction
             readings = self.world.read(res, self.sensor_rng, self.config.sensor)
-        if readings.shape != seen.shape:
-            raise ValueError(f"readings: {readings.size} values for {len(seen)} looks")
-        if len(readings) and not bool(np.all((readings >= 0.0) & (readings <= 1.0))):
-            raise ValueError("readings: tumor probabilities must lie in [0, 1]")
         self.last_looks, self.last_readings = seen, readings
         self._looks_since_update.append((seen, readings))
-        ids, labels, weights = self.look_weights(seen, readings, self._look_travel(res, arcs))
+        travel = None if self._evidence_mode() == "per-point" else self._look_travel(res, arcs)
+        ids, labels, weights = self.look_weights(seen, readings, travel)
         self.observed[seen] = True
         self.pending.append((ids, labels, weights))
         for arc, hits in zip(arcs, res.tumor_hits, strict=True):
@@ -428,6 +431,11 @@ class Episode:
         gaps = np.where(gaps > 1e-9, gaps, step)
         return np.repeat(gaps, res.looks_per_pose)
 
+    def _evidence_mode(self) -> str:
+        """``map.evidence`` as it applies: per-point with a noisy sensor is per-mm."""
+        mode = self.config.map.evidence
+        return "per-mm" if mode == "per-point" and self.config.sensor.noisy else mode
+
     def look_weights(
         self,
         seen: NDArray[np.int64],
@@ -448,14 +456,10 @@ class Episode:
           sensor: as ``per-mm`` (a single noisy look is not a point's truth).
         """
         m = self.config.map
-        mode = m.evidence
-        if mode == "per-point" and self.config.sensor.noisy:
-            mode = "per-mm"
+        mode = self._evidence_mode()
         first_only = (mode == "per-point") or (mode == "per-look" and not m.repeat_observations)
         if first_only:
-            ids, first = np.unique(seen, return_index=True)
-            fresh = ~self.observed[ids]
-            ids, labels = ids[fresh], readings[first[fresh]]
+            ids, labels = first_looks(seen, readings, self.observed, self._first_scratch)
             w = m.evidence_weight if mode == "per-point" else 1.0
             return ids, labels, np.full(len(ids), w)
         if mode == "per-look":
@@ -603,7 +607,11 @@ class Episode:
             changed = np.union1d(rows, newly)
             delta = new_w[changed] - self._stop_w[changed]
             nz = delta != 0
-            gain = self._stop_gain + np.asarray(w.incidence_csc[:, changed[nz]] @ delta[nz]).ravel()
+            csc = w.incidence_csc  # A[:, cols] @ x without slicing A (scipy's sums)
+            cols = changed[nz]
+            gain = self._stop_gain + csc_columns_matvec(
+                csc.indptr, csc.indices, csc.data, cols, delta[nz], csc.shape[0]
+            )
         self._stop_w, self._stop_gain = new_w, gain
         self._stop_observed = self.observed.copy()
         return float(new_w.sum()), float(gain.max()) if len(gain) else 0.0

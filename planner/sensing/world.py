@@ -43,7 +43,7 @@ from anatomap.planner.caching import EDGE_POSES_CACHE_SIZE, WORLD_CACHE_SIZE, Bo
 from anatomap.planner.config import EpisodeConfig, SensorConfig
 from anatomap.planner.geometry.cone import Cone, LatticeIndex
 from anatomap.planner.geometry.points import lattice_points
-from anatomap.planner.kernels import csr_rows_union
+from anatomap.planner.kernels import chunk_candidates, cone_point_hits, csr_rows_union
 from anatomap.planner.mapping.acquisition import CellIncidence
 from anatomap.planner.mapping.hilbert_map import HilbertMap
 from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Scenario, Workspace
@@ -176,6 +176,10 @@ class SensingGeometry:
             return self._distance_matrix
 
 
+#: Points in spatial chunks: (ptr, ids, centres, radii); see World._tumor_chunks.
+_Chunks = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]
+
+
 class World:
     """The simulated world of a scenario: its :class:`SensingGeometry` (``geometry``)
     plus the ground truth the noiseless sensor reads and detection is measured on.
@@ -259,7 +263,8 @@ class World:
         # the containment test's tolerance): bounds the tumor points an edge can see.
         cone = self.cone
         self._cone_reach_mm = math.sqrt(cone.depth_mm**2 + cone.radius_mm**2 + 1e-9) + 1e-6
-        self._tumor_tree: cKDTree | None = None  # of the reachable tumor points (lazy)
+        # The reachable tumor points in spatial chunks (lazy; see _tumor_chunks).
+        self._chunks: _Chunks | None = None
         self._reach_ids = np.zeros(0, dtype=np.int64)
         # Lattice and tumor ids seen from the poses along an edge (see sense_edge).
         self._edge_poses: BoundedCache[tuple[int, int, int], _EdgePoses] = BoundedCache(
@@ -361,10 +366,15 @@ class World:
         # length of the edge (the apexes run along it): test only those (usually none).
         near = self._tumor_points_near(a, b)
         if len(near):
-            tumor_ids = [
-                near[self.cone.contains(apexes[k], axes[k], self.tumor_points_mm[near])]
-                for k in range(n)
-            ]
+            ptr, hit = cone_point_hits(
+                self.tumor_points_mm,
+                near,
+                apexes,
+                axes,
+                depth_mm=self.cone.depth_mm,
+                tan_half_angle=self.cone.tan_half_angle,
+            )
+            tumor_ids = [hit[ptr[k] : ptr[k + 1]] for k in range(n)]
         else:
             tumor_ids = [near] * n
         counts = np.array([len(x) for x in lattice_ids], dtype=np.int64)
@@ -375,18 +385,45 @@ class World:
     def _tumor_points_near(
         self, a: NDArray[np.float64], b: NDArray[np.float64]
     ) -> NDArray[np.int64]:
-        """The reachable tumor point ids (ascending) within a cone's slant length of the
-        segment ``a``–``b``: a ball query of a k-d tree, then the exact distance."""
-        if self._tumor_tree is None:
-            self._reach_ids = np.flatnonzero(self.tumor_reachable)
-            self._tumor_tree = cKDTree(self.tumor_points_mm[self._reach_ids])
-        reach = self._reach_ids
-        if not len(reach):
-            return reach
-        half = 0.5 * float(np.linalg.norm(b - a))
-        found = self._tumor_tree.query_ball_point(0.5 * (a + b), self._cone_reach_mm + half)
-        cand = reach[np.sort(np.asarray(found, dtype=np.int64))]
-        return cand[_within_of_segment(self.tumor_points_mm[cand], a, b, self._cone_reach_mm)]
+        """Reachable tumor point ids (ascending), a superset of those within a cone's
+        slant length of the segment ``a``–``b``: the points of the chunks
+        (:meth:`_tumor_chunks`) whose bounding ball comes that close."""
+        chunks = self._tumor_chunks()
+        if chunks is None:
+            return self._reach_ids
+        ptr, ids, centres, radii = chunks
+        return chunk_candidates(ptr, ids, centres, radii, a, b, self._cone_reach_mm)
+
+    def _tumor_chunks(
+        self,
+    ) -> (
+        tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]] | None
+    ):
+        """The reachable tumor points grouped by a 16 mm grid: ``(ptr, ids, centres,
+        radii)`` — chunk ``c``'s ids ``ids[ptr[c]:ptr[c + 1]]`` lie within ``radii[c]``
+        of ``centres[c]``, so an edge farther than the cone's reach from a chunk's ball
+        sees none of it (None: no reachable tumor point). Built once."""
+        with self._lock:
+            if self._chunks is None:
+                reach = np.flatnonzero(self.tumor_reachable)
+                self._reach_ids = reach
+                if not len(reach):
+                    return None
+                pts = self.tumor_points_mm[reach]
+                key = np.floor(pts / 16.0).astype(np.int64)
+                _, chunk = np.unique(key, axis=0, return_inverse=True)
+                chunk = chunk.ravel()
+                order = np.argsort(chunk, kind="stable")
+                counts = np.bincount(chunk)
+                ptr = np.zeros(len(counts) + 1, dtype=np.int64)
+                ptr[1:] = np.cumsum(counts)
+                centres = np.stack(
+                    [np.bincount(chunk, weights=pts[:, k]) / counts for k in range(3)], axis=1
+                )
+                radii = np.zeros(len(counts))
+                np.maximum.at(radii, chunk, np.linalg.norm(pts - centres[chunk], axis=1))
+                self._chunks = (ptr, reach[order], centres, radii)
+            return self._chunks
 
     def look_geometry(
         self,
@@ -530,17 +567,6 @@ class _EdgePoses:
             got = world.look_geometry(self.apexes, self.axes, self.pose, self.observed)
             self._fractions["looks"] = got
         return got
-
-
-def _within_of_segment(
-    points: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64], radius: float
-) -> NDArray[np.bool_]:
-    """Which ``points`` lie within ``radius`` of the segment ``a``–``b``."""
-    d = b - a
-    dd = float(d @ d)
-    t = np.zeros(len(points)) if dd == 0.0 else np.clip((points - a) @ d / dd, 0.0, 1.0)
-    gap = points - (a + t[:, None] * d)
-    return np.einsum("ij,ij->i", gap, gap) <= radius * radius
 
 
 _WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)
