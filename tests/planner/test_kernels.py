@@ -158,3 +158,45 @@ def test_local_update_on_the_coupling_pattern_equals_the_growing_precision(
 def test_global_scope_keeps_the_plain_precision() -> None:
     m = hm.HilbertMap(np.zeros(3), np.ones(3) * 40, MapConfig(hinges=(5, 5, 5), scope="global"))
     assert m.precision.nnz == m.n_hinges
+
+
+def test_cone_point_hits_and_chunk_candidates_match_the_numpy_test() -> None:
+    world = build_world(make_synthetic(0, seed=7), EpisodeConfig())
+    tp = world.tumor_points_mm
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        e = world.edges[rng.integers(len(world.edges))]
+        u, v = int(e[0]), int(e[1])
+        a, b = world.positions_mm[u], world.positions_mm[v]
+        cand = world._tumor_points_near(a, b)
+        assert np.all(np.diff(cand) > 0)
+        t = np.array([0.5, 1.0])
+        apexes = a + t[:, None] * (b - a)
+        axes = (1 - t)[:, None] * world.normals[u] + t[:, None] * world.normals[v]
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        everyone = np.flatnonzero(world.tumor_reachable)
+        ptr, hits = K.cone_point_hits(
+            tp,
+            cand,
+            apexes,
+            axes,
+            depth_mm=world.cone.depth_mm,
+            tan_half_angle=world.cone.tan_half_angle,
+        )
+        for k in range(2):
+            want = everyone[world.cone.contains(apexes[k], axes[k], tp[everyone])]
+            np.testing.assert_array_equal(hits[ptr[k] : ptr[k + 1]], want)
+
+
+def test_first_looks_is_unique_of_the_unobserved() -> None:
+    rng = np.random.default_rng(4)
+    seen = rng.integers(0, 50, 200)
+    readings = rng.random(200)
+    observed = rng.random(50) < 0.4
+    scratch = np.full(50, -1, dtype=np.int64)
+    ids, vals = K.first_looks(seen, readings, observed, scratch)
+    u, first = np.unique(seen, return_index=True)
+    keep = ~observed[u]
+    np.testing.assert_array_equal(ids, u[keep])
+    np.testing.assert_array_equal(vals, readings[first[keep]])
+    assert np.all(scratch == -1)
