@@ -275,12 +275,13 @@ def config_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[tuple
     ids_b = [s.get("id") for s in b.get("scenarios", []) if isinstance(s, Mapping)]
     if ids_a != ids_b:
         fa["scenarios(ids)"], fb["scenarios(ids)"] = ids_a, ids_b
-    missing = object()
     out = []
     for k in sorted(set(fa) | set(fb)):
-        va, vb = fa.get(k, missing), fb.get(k, missing)
+        # A setting one side lacks reads as None (unset): a setting added since, at its
+        # unset default, is no difference.
+        va, vb = fa.get(k), fb.get(k)
         if va != vb:
-            out.append((k, None if va is missing else va, None if vb is missing else vb))
+            out.append((k, va, vb))
     return out
 
 

@@ -190,3 +190,11 @@ def test_config_differences() -> None:
     b = {"episode": {"planner": {"lam": 1.0}}, "seed": 0, "command": "y", "scenarios": []}
     assert config_differences(a, b) == [("episode.planner.lam", 7000.0, 1.0)]
     assert config_differences(a, a) == []
+
+
+def test_config_differences_read_a_missing_setting_as_unset() -> None:
+    a = {"episode": {"prior": {"source": "none"}}}
+    b = {"episode": {"prior": {"source": "none", "negative_rate": None}}}
+    assert config_differences(a, b) == []
+    c = {"episode": {"prior": {"source": "none", "negative_rate": 0.1}}}
+    assert config_differences(a, c) == [("episode.prior.negative_rate", None, 0.1)]
