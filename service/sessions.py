@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
@@ -72,7 +73,15 @@ from anatomap.planner.storage import atomic_write_json
 from anatomap.service.errors import validation_body
 from anatomap.service.eventlog import append_event, repair
 from anatomap.service.mcaplog import McapLog
-from anatomap.service.sessions_models import ObservationIn, Reading
+from anatomap.service.sessions_input import (
+    Decoded,
+    ObservationArrays,
+    SnapError,
+    Snapper,
+    parse_observation,
+    reading_arrays,
+)
+from anatomap.service.sessions_models import Reading
 
 __all__ = ["Answer", "Limits", "LiveSession", "SessionFiles", "create_session", "load_session"]
 
@@ -267,12 +276,15 @@ class LiveSession:
         self.last_seq: int | None = None
         self.answers: dict[int, tuple[str, bytes]] = {}
         self._ignored = 0
+        self._decoded: list[Decoded] = []
         self.created_at = float(spec.get("created_at", time.time()))
         self._result: dict[str, Any] | None = None
         self.log: McapLog | None = None
         #: Log iterations after the answer is sent (live requests), not before it.
         self.defer_log = False
         self._views: list[Any] = []
+        #: The observation log, open for appending once the first line is written.
+        self._obs_fd: int | None = None
         start_reading = spec.get("start_reading")
         if start_reading is not None or not self.has_truth:
             ids, values = _decode(start_reading)
@@ -332,8 +344,10 @@ class LiveSession:
             return np.zeros(len(self.truth_world.tumor_points_mm), dtype=bool)
         return ep.detected
 
-    def apply(self, record: dict[str, Any]) -> None:
-        """Apply one normalised observation (from a request or from the log)."""
+    def apply(self, record: dict[str, Any], decoded: list[Decoded] | None = None) -> None:
+        """Apply one normalised observation (from a request or from the log).
+        ``decoded``: the arrays its readings decode to (poses, then the deviation's),
+        when the caller has them (a request: :meth:`normalise`); else from the record."""
         ep, seg = self.ep, self.segment
         assert seg is not None
         if record.get("simulate"):
@@ -343,7 +357,7 @@ class LiveSession:
             detected = ep.detected.copy()
             hits_at = self._truth_hits_along(seg, len(record["poses"]))
             for k, item in enumerate(record["poses"]):
-                ids, values = _decode(item)
+                ids, values = decoded[k] if decoded is not None else _decode(item)
                 hits = hits_at[k]
                 hits = hits[~detected[hits]]
                 detected[hits] = True
@@ -355,7 +369,8 @@ class LiveSession:
                 position = np.asarray(dev["position_mm"], dtype=np.float64)
                 reading = None
                 if "ids" in dev:
-                    ids, values = _decode(dev)
+                    n = len(record["poses"])
+                    ids, values = decoded[n] if decoded is not None else _decode(dev)
                     hits = np.zeros(0, dtype=np.int64)
                     if self.has_truth:
                         tw = self.truth_world
@@ -386,16 +401,21 @@ class LiveSession:
 
     # -------------------------------------------------------------- requests
 
-    def normalise(self, obs: ObservationIn) -> dict[str, Any]:
+    def normalise(self, obs: ObservationArrays) -> tuple[dict[str, Any], list[Decoded]]:
         """Check an observation against the session; its normalised record (lattice
-        ids and labels per pose, the deviation's vertex). Raises :class:`Rejected` (422
-        naming the field, or 409) before anything changes."""
+        ids and labels per pose, the deviation's vertex) and the arrays the record's
+        readings decode to (poses in order, then the deviation's). Raises
+        :class:`Rejected` (422 naming the field, or 409) before anything changes."""
         self._ignored = 0
-        record = self._normalise(obs)
+        self._decoded = []
+        try:
+            record = self._normalise(obs)
+        except SnapError as exc:
+            raise Rejected(_error(422, exc.field, exc.message)) from None
         record["ignored"] = self._ignored
-        return record
+        return record, self._decoded
 
-    def _normalise(self, obs: ObservationIn) -> dict[str, Any]:
+    def _normalise(self, obs: ObservationArrays) -> dict[str, Any]:
         lim = self.limits
         if self.ep.done or self.segment is None:
             raise Rejected(_error(409, "seq", f"the session is over ({self.ep.stop_reason})"))
@@ -433,8 +453,8 @@ class LiveSession:
                     "ANATOMAP_SESSION_MAX_POSES)",
                 )
             )
-        total = sum(_n_points(p) for p in obs.poses)
-        total += _n_points(obs.deviation) if obs.deviation is not None else 0
+        total = sum(p.n_points for p in obs.poses)
+        total += obs.deviation.n_points if obs.deviation is not None else 0
         if total > lim.max_points:
             raise Rejected(
                 _error(
@@ -444,6 +464,9 @@ class LiveSession:
                     "(ANATOMAP_SESSION_MAX_POINTS)",
                 )
             )
+        dev = obs.deviation
+        readings = list(obs.poses) + ([dev] if dev is not None else [])
+        snapper = Snapper(self.scenario, self.world, lim.snap_tolerance_mm, readings)
         poses = []
         for k, pose in enumerate(obs.poses):
             if pose.index != k:
@@ -455,13 +478,13 @@ class LiveSession:
                         "segment's poses in order, from the first",
                     )
                 )
-            poses.append(self._snap(pose, f"poses.{k}"))
+            poses.append(self._snap(snapper, k, f"poses.{k}"))
         record: dict[str, Any] = {"seq": obs.seq, "poses": poses}
-        dev = obs.deviation
         ends_inside = 0 < len(poses) < n_poses and not _ends_on_vertex(seg, len(poses))
         if dev is not None or ends_inside:
             w = self.truth_world
             if dev is not None:
+                assert dev.position_mm is not None
                 position = np.asarray(dev.position_mm, dtype=np.float64)
             else:
                 apexes, _, _ = seg.poses(w)
@@ -478,13 +501,14 @@ class LiveSession:
                     )
                 )
             entry: dict[str, Any] = {"vertex": int(vertex), "position_mm": position.tolist()}
-            if dev is not None and (_n_points(dev) or dev.labels is not None):
-                entry.update(self._snap(dev, "deviation"))
+            if dev is not None and (dev.n_points or dev.has_labels):
+                entry.update(self._snap(snapper, len(obs.poses), "deviation"))
             record["deviation"] = entry
         return record
 
-    def _snap(self, reading: Reading, where: str) -> dict[str, Any]:
-        entry, ignored = snap_reading(self.scenario, self.world, self.limits, reading, where)
+    def _snap(self, snapper: Snapper, k: int, where: str) -> dict[str, Any]:
+        entry, decoded, ignored = snapper.entry(k, where)
+        self._decoded.append(decoded)
         self._ignored += ignored
         return entry
 
@@ -596,7 +620,28 @@ class LiveSession:
             self._result = trial_record(res, 0)
         return Answer.json(200, self._result)
 
+    def append_observation(self, line: bytes) -> None:
+        """Append one line to the observation log and wait until it is on disk
+        (``fdatasync``: the data and the file's size; the file is kept open)."""
+        if self._obs_fd is None:
+            path = self.files.observations
+            created = not path.exists()
+            self._obs_fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            if created:  # the new name is durable too
+                dir_fd = os.open(self.files.dir, os.O_RDONLY)
+                try:
+                    os.fsync(dir_fd)
+                finally:
+                    os.close(dir_fd)
+        view = memoryview(line)
+        while view:
+            view = view[os.write(self._obs_fd, view) :]
+        os.fdatasync(self._obs_fd)
+
     def close(self) -> None:
+        if self._obs_fd is not None:
+            os.close(self._obs_fd)
+            self._obs_fd = None
         self.flush_log()
         if self.log is not None:
             self.log.close()
@@ -606,81 +651,15 @@ class LiveSession:
 def snap_reading(
     scenario: Scenario, world: World, limits: Limits, reading: Reading, where: str
 ) -> tuple[dict[str, Any], int]:
-    """Reported points → query-lattice ids (within the snap tolerance) and their
-    readings: labels (stored as a 0/1 string) or tumor probabilities (stored as floats,
-    which the map takes as soft labels under the sensor's likelihood)."""
-    if reading.labels is not None:
-        labels = np.asarray(reading.labels, dtype=np.float64)
-    elif reading.probabilities is not None:
-        labels = np.asarray(reading.probabilities, dtype=np.float64)
-    else:
-        labels = np.zeros(0, dtype=np.float64)
-    soft = reading.probabilities is not None
-    if reading.lattice_ids is not None:
-        ids = np.asarray(reading.lattice_ids, dtype=np.int64)
-        n_query = len(world.query_points_mm)
-        bad = np.flatnonzero(ids >= n_query)
-        if len(bad):
-            j = int(bad[0])
-            raise Rejected(
-                _error(
-                    422,
-                    f"{where}.lattice_ids.{j}",
-                    f"{int(ids[j])} is not a query-lattice id (0..{n_query - 1})",
-                )
-            )
-        ids, first = np.unique(ids, return_index=True)
-        return _entry(ids, labels[first], soft), 0
-    pts = np.asarray(reading.points_mm, dtype=np.float64).reshape(-1, 3)
-    a = scenario.anatomy
-    outside = np.flatnonzero(np.any((pts < a.box_min_mm) | (pts > a.box_max_mm), axis=1))
-    if len(outside):
-        j = int(outside[0])
-        raise Rejected(
-            _error(
-                422,
-                f"{where}.points_mm.{j}",
-                f"point {[round(float(x), 3) for x in pts[j]]} is outside the anatomy "
-                f"box {a.box_min_mm.tolist()}..{a.box_max_mm.tolist()} "
-                f"({len(outside)} such points)",
-            )
-        )
-    lat = world.lattice
-    cell = np.rint((pts - lat.origin_mm) / lat.spacing_mm).astype(np.int64)
-    off = np.linalg.norm(pts - (lat.origin_mm + cell * lat.spacing_mm), axis=1)
-    far = np.flatnonzero(off > limits.snap_tolerance_mm)
-    if len(far):
-        j = int(far[0])
-        raise Rejected(
-            _error(
-                422,
-                f"{where}.points_mm.{j}",
-                f"not on the query lattice: {off[j]:.2f} mm from the nearest lattice "
-                f"point (tolerance {limits.snap_tolerance_mm:g} mm, "
-                "ANATOMAP_SESSION_SNAP_TOLERANCE_MM; GET /sessions/{id}/map lists it)",
-            )
-        )
-    shape = np.array(lat.ids.shape)
-    inside = np.all((cell >= 0) & (cell < shape), axis=1)
-    ids = np.full(len(pts), -1, dtype=np.int64)
-    c = cell[inside]
-    ids[inside] = lat.ids[c[:, 0], c[:, 1], c[:, 2]]
-    keep = ids >= 0
-    ids, labels = ids[keep], labels[keep]
-    # one observation per lattice point and pose (as the simulated sensor reports)
-    ids, first = np.unique(ids, return_index=True)
-    return _entry(ids, labels[first], soft), int((~keep).sum())
-
-
-def _entry(ids: NDArray[np.int64], readings: NDArray[np.float64], soft: bool) -> dict[str, Any]:
-    """A pose's normalised record: lattice ids, and labels or probabilities."""
-    if soft:
-        return {"ids": ids.tolist(), "p": [float(x) for x in readings]}
-    return {"ids": ids.tolist(), "labels": "".join("1" if b else "0" for b in readings > 0.5)}
-
-
-def _n_points(reading: Reading) -> int:
-    return len(reading.points_mm) + len(reading.lattice_ids or ())
+    """A reading (the start reading) snapped onto the query lattice: its normalised
+    record and the number of its points outside the mapped tissue. Raises
+    :class:`ConfigError` (a 422 naming the field) for a point it refuses."""
+    snapper = Snapper(scenario, world, limits.snap_tolerance_mm, [reading_arrays(reading)])
+    try:
+        entry, _, ignored = snapper.entry(0, where)
+    except SnapError as exc:
+        raise ConfigError(str(exc)) from None
+    return entry, ignored
 
 
 def _ends_on_vertex(seg: Segment, n_visited: int) -> bool:
@@ -779,7 +758,7 @@ def load_session(root: Path, session_id: str, store: Path, limits: Limits) -> Li
     except FileNotFoundError:
         lines = []
     for line in lines:
-        entry = json.loads(line)
+        entry = orjson.loads(line)
         session.apply(entry["record"])
         seq = int(entry["seq"])
         doc = session.step_doc(seq, int(entry["record"].get("ignored", 0)))
@@ -818,11 +797,11 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
 
     A ``seq`` already applied returns the answer it got then (409 if the body differs);
     a lower one never applied is a 409. Nothing changes before the record is valid; the
-    log line is fsync'd before the answer leaves."""
+    log line is on disk (``fdatasync``) before the answer leaves."""
     t0 = time.perf_counter()
     sha = hashlib.sha256(raw).hexdigest()
     try:
-        obs = ObservationIn.model_validate_json(raw)
+        obs = parse_observation(raw)
     except ValidationError as exc:
         errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors()]
         return Answer.json(422, validation_body(errors))
@@ -836,32 +815,25 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
     if session.last_seq is not None and seq <= session.last_seq:
         return _error(409, "seq", f"seq {seq} is not after the last applied seq {session.last_seq}")
     try:
-        record = session.normalise(obs)
+        record, decoded = session.normalise(obs)
     except Rejected as rej:
         return rej.answer
     t2 = time.perf_counter()
     session.defer_log = True
     try:
-        session.apply(record)
+        session.apply(record, decoded)
     finally:
         session.defer_log = False
     t3 = time.perf_counter()
-    doc = session.step_doc(seq, record["ignored"])
+    body = _dumps(session.step_doc(seq, record["ignored"]))
     entry = {
         "seq": seq,
         "sha256": sha,
-        "answer": _answer_hash(doc),
+        "answer": hashlib.sha256(body).hexdigest(),
         "record": record,
         "t": time.time(),
     }
-    line = (json.dumps(entry, separators=(",", ":")) + "\n").encode()
-    fd = os.open(session.files.observations, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        os.write(fd, line)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    body = _dumps(doc)
+    session.append_observation(orjson.dumps(entry) + b"\n")
     session.answers[seq] = (sha, body)
     session.last_seq = seq
     t4 = time.perf_counter()

@@ -803,7 +803,10 @@ class Episode:
                 break
             got = readings[k : k + n]
             k += len(got)
-            apexes = self.world.edge_poses(u, v, n).apexes
+            # The edge's pose apexes, as World.edge_poses interpolates them (without
+            # the simulated sensor's cone lookups, which a reported edge does not need).
+            a, b = self.world.positions_mm[u], self.world.positions_mm[v]
+            apexes = a + (np.arange(1, n + 1) / n)[:, None] * (b - a)
             if len(got) == n:
                 res = _poses_result(got)
                 if self._traverse(u, v, n, res, apexes, reached):
@@ -812,7 +815,6 @@ class Episode:
                 continue
             # The probe stopped inside this edge: the poses it reached count, at their
             # arc lengths; it is then wherever the deviation says.
-            a, b = self.world.positions_mm[u], self.world.positions_mm[v]
             edge_len = float(np.linalg.norm(b - a))
             t = np.arange(1, len(got) + 1) / n
             res = _poses_result(got)
