@@ -7,15 +7,24 @@ with their labels. Per observation it records
 
 - ``server_ms``: the ``Server-Timing: app;dur`` of the answer (request in → answer out,
   the wait for the session process included);
-- ``process_ms``: the session process's own time (``X-Session-Process-Ms``: parsing and
-  validation of the body, snapping, the planning step, the fsync'd log line);
+- ``process_ms``: the session process's own time (``X-Session-Process-Ms``), and its
+  parts (``X-Session-Timing``): ``parse`` (the body parsed and validated), ``check``
+  (checks against the session, points snapped onto the lattice), ``step`` (what was
+  sensed absorbed into the episode, or simulated), ``plan`` (the planner's next
+  iteration: map update, EI, stop measures, search), ``answer`` (its JSON and hash),
+  ``log`` (the observation log line, on disk before the answer leaves);
+- ``server``: ``server_ms − process_ms``, the server's own share (reading the body,
+  the hop to the session process and back);
 - ``client_ms``: the client's round trip (serialising the body, HTTP, parsing the answer).
 
-``--mode ids`` reports the sensed points by their query-lattice ids (a body about 4×
-smaller), ``--mode simulate`` posts ``simulate: true`` (no points in the body: the step
-alone). Prints p50/p99 per run with the load average beside them, and a JSON last line.
+``--mode points`` (the default; ``reported`` is the old name) posts world points with
+their labels, as a robot reports them; ``--mode ids`` the sensed points' query-lattice
+ids (a body about 3.5× smaller); ``--mode simulate`` posts ``simulate: true`` (no points
+in the body: the step alone). ``--rounds R`` drives R sessions one after another per
+concurrency level (more samples for the p99). Prints p50/p99 per run with the load
+average beside them, and a JSON last line.
 
-    python benchmarks/session_latency.py --sessions 1 10 --steps 30
+    python benchmarks/session_latency.py --sessions 1 10 --steps 60 --layout 5
 """
 
 from __future__ import annotations
@@ -108,6 +117,10 @@ def _drive(
             )
 
 
+#: The session process's parts of an observation (``X-Session-Timing``).
+_PARTS = ("parse", "check", "step", "plan", "answer", "log")
+
+
 def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
@@ -117,10 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sessions", type=int, nargs="+", default=[1, 10])
     p.add_argument("--steps", type=int, default=30, help="observations per session")
     p.add_argument("--method", default="ours")
-    p.add_argument("--mode", choices=["reported", "ids", "simulate"], default="reported")
+    p.add_argument("--mode", choices=["points", "reported", "ids", "simulate"], default="points")
+    p.add_argument("--rounds", type=int, default=1, help="sessions in turn per level")
     p.add_argument("--layout", type=int, default=0)
     p.add_argument("--processes", type=int, default=1, help="ANATOMAP_SESSION_PROCESSES")
     args = p.parse_args(argv)
+    if args.mode == "reported":
+        args.mode = "points"
 
     config = EpisodeConfig()
     scenario = make_synthetic(args.layout, seed=0)
@@ -153,65 +169,63 @@ def main(argv: list[str] | None = None) -> int:
             )
             rng = np.random.default_rng(7)
             for n in args.sessions:
-                starts = rng.integers(world.graph.n, size=n)
-                samples: list[list[dict[str, float]]] = [[] for _ in range(n)]
-                barrier = threading.Barrier(n)
+                samples: list[list[dict[str, float]]] = [[] for _ in range(n * args.rounds)]
                 load_before = _load()
-                threads = [
-                    threading.Thread(
-                        target=_drive,
-                        args=(
-                            server.url,
-                            scenario,
-                            args.method,
-                            int(starts[i]),
-                            args.steps,
-                            args.mode,
-                            sense,
-                            world,
-                            samples[i],
-                            barrier,
-                        ),
-                    )
-                    for i in range(n)
-                ]
                 t0 = time.perf_counter()
-                for t in threads:
-                    t.start()
-                for t in threads:
-                    t.join()
+                for r in range(args.rounds):
+                    starts = rng.integers(world.graph.n, size=n)
+                    barrier = threading.Barrier(n)
+                    threads = [
+                        threading.Thread(
+                            target=_drive,
+                            args=(
+                                server.url,
+                                scenario,
+                                args.method,
+                                int(starts[i]),
+                                args.steps,
+                                args.mode,
+                                sense,
+                                world,
+                                samples[r * n + i],
+                                barrier,
+                            ),
+                        )
+                        for i in range(n)
+                    ]
+                    for t in threads:
+                        t.start()
+                    for t in threads:
+                        t.join()
                 wall = time.perf_counter() - t0
                 flat = [s for per in samples for s in per]
-                run = {
+                for s in flat:
+                    s["server_own_ms"] = s["server_ms"] - s["process_ms"]
+                run: dict[str, Any] = {
                     "sessions": n,
+                    "rounds": args.rounds,
                     "observations": len(flat),
-                    "server_ms_p50": _pct([s["server_ms"] for s in flat], 50),
-                    "server_ms_p99": _pct([s["server_ms"] for s in flat], 99),
-                    "process_ms_p50": _pct([s["process_ms"] for s in flat], 50),
-                    "process_ms_p99": _pct([s["process_ms"] for s in flat], 99),
                     **{
-                        f"{part}_ms_p{q}": _pct([s.get(f"{part}_ms", np.nan) for s in flat], q)
-                        for part in ("parse", "check", "step", "log")
+                        f"{key}_ms_p{q}": _pct([s.get(f"{key}_ms", np.nan) for s in flat], q)
+                        for key in ("server", "process", *_PARTS, "server_own", "client")
                         for q in (50, 99)
                     },
-                    "client_ms_p50": _pct([s["client_ms"] for s in flat], 50),
-                    "client_ms_p99": _pct([s["client_ms"] for s in flat], 99),
                     "points_per_observation": _pct([s["points"] for s in flat], 50),
                     "wall_s": wall,
                     "load_before": load_before,
                     "load_after": _load(),
                 }
                 runs.append(run)
+                parts = ", ".join(
+                    f"{k} {run[f'{k}_ms_p50']:.1f}/{run[f'{k}_ms_p99']:.1f}"
+                    for k in (*_PARTS, "server_own")
+                )
                 print(
-                    f"{n:3d} session(s), {len(flat)} observations ({args.mode}, "
+                    f"{n:3d} session(s) x {args.rounds}, {len(flat)} observations ({args.mode}, "
                     f"{run['points_per_observation']:.0f} points each): server p50 "
-                    f"{run['server_ms_p50']:.1f} ms p99 {run['server_ms_p99']:.1f} ms (process "
-                    f"p50 {run['process_ms_p50']:.1f} p99 {run['process_ms_p99']:.1f}: step p50 "
-                    f"{run['step_ms_p50']:.1f} p99 {run['step_ms_p99']:.1f}, parse+check p50 "
-                    f"{run['parse_ms_p50'] + run['check_ms_p50']:.1f}, log p50 "
-                    f"{run['log_ms_p50']:.1f}); client "
-                    f"p50 {run['client_ms_p50']:.1f} ms p99 {run['client_ms_p99']:.1f} ms; "
-                    f"load {load_before} -> {run['load_after']}",
+                    f"{run['server_ms_p50']:.1f} ms p99 {run['server_ms_p99']:.1f} ms "
+                    f"[p50/p99: {parts}]; client p50 {run['client_ms_p50']:.1f} ms p99 "
+                    f"{run['client_ms_p99']:.1f} ms; load {load_before} -> {run['load_after']}",
                     flush=True,
                 )
         finally:

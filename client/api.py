@@ -132,7 +132,8 @@ class AnatomapClient:
         self.last_server_ms: float | None = None
         #: The session process's time on the last session request (ms), or None.
         self.last_process_ms: float | None = None
-        #: Its parts for an observation (``{"parse", "check", "step", "log"}`` in ms).
+        #: Its parts for an observation (``parse``, ``check``, ``step``, ``plan``,
+        #: ``answer``, ``log``: ms, the ``X-Session-Timing`` header).
         self.last_parts_ms: dict[str, float] = {}
 
     def __enter__(self) -> AnatomapClient:

@@ -105,9 +105,11 @@ class Answer:
     status: int
     body: bytes
     media_type: str = "application/json"
-    #: Where the session process spent the time (``parse;dur=…, check;…, step;…,
-    #: log;…`` in ms: body validation, snapping and checks, the planning step, the
-    #: fsync'd log line and the answer), sent as ``X-Session-Timing``.
+    #: Where the session process spent the time on an observation (``parse;dur=…,
+    #: check;…, step;…, plan;…, answer;…, log;…`` in ms: parsing and validating the
+    #: body; snapping and the checks against the session; absorbing what was sensed
+    #: (or simulating it); the planner's next iteration; the answer's JSON and hash;
+    #: the log line, on disk), sent as ``X-Session-Timing``.
     timing: str = ""
 
     @classmethod
@@ -285,6 +287,7 @@ class LiveSession:
         self._views: list[Any] = []
         #: The observation log, open for appending once the first line is written.
         self._obs_fd: int | None = None
+        self.plan_s = 0.0
         start_reading = spec.get("start_reading")
         if start_reading is not None or not self.has_truth:
             ids, values = _decode(start_reading)
@@ -381,7 +384,10 @@ class LiveSession:
                 deviation = Deviation(vertex=vertex, position_mm=position, reading=reading)
             rec = ep.observe(readings, deviation=deviation)
         self._log_iteration(rec)
+        t0 = time.perf_counter()
         self._plan()
+        #: Time of the last :meth:`apply`'s planning (the planner's next iteration), s.
+        self.plan_s = time.perf_counter() - t0
 
     def _log_iteration(self, rec: Any) -> None:
         if self.log is None:
@@ -826,6 +832,7 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
         session.defer_log = False
     t3 = time.perf_counter()
     body = _dumps(session.step_doc(seq, record["ignored"]))
+    t4 = time.perf_counter()
     entry = {
         "seq": seq,
         "sha256": sha,
@@ -836,8 +843,16 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
     session.append_observation(orjson.dumps(entry) + b"\n")
     session.answers[seq] = (sha, body)
     session.last_seq = seq
-    t4 = time.perf_counter()
-    parts = {"parse": t1 - t0, "check": t2 - t1, "step": t3 - t2, "log": t4 - t3}
+    t5 = time.perf_counter()
+    plan = session.plan_s
+    parts = {
+        "parse": t1 - t0,
+        "check": t2 - t1,
+        "step": t3 - t2 - plan,
+        "plan": plan,
+        "answer": t4 - t3,
+        "log": t5 - t4,
+    }
     timing = ", ".join(f"{k};dur={v * 1e3:.2f}" for k, v in parts.items())
     return Answer(200, body, timing=timing)
 

@@ -42,7 +42,8 @@ class Reply:
     body: bytes
     #: Time the session process spent on the request (ms).
     process_ms: float
-    #: Its parts (``parse;dur=…, check;…, step;…, log;…``), for observations.
+    #: Its parts (``parse;dur=…, check;…, step;…, plan;…, answer;…, log;…``), for
+    #: observations (:attr:`anatomap.service.sessions.Answer.timing`).
     timing: str = ""
 
 

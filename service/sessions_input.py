@@ -19,7 +19,6 @@ pose cost as much again: a third of a step. Here:
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -103,7 +102,13 @@ def parse_observation(raw: bytes) -> ObservationArrays:
 
 
 def _fast(raw: bytes) -> ObservationArrays | None:
-    """The observation if the fast checks accept it, else None (the model decides)."""
+    """The observation if the fast checks accept it, else None (the model decides).
+
+    The number lists become arrays with numpy's own type inference (one pass in C): a
+    list that holds anything but numbers (a string, a null, a nested list, a ragged row)
+    does not give a float or integer array and is refused. JSON's booleans are the one
+    thing numpy would take for numbers, so the literal ``true``/``false`` tokens of the
+    body are counted: exactly as many as the labels (and ``simulate``) hold, or refused."""
     try:
         doc = orjson.loads(raw)
     except orjson.JSONDecodeError:
@@ -119,6 +124,7 @@ def _fast(raw: bytes) -> ObservationArrays | None:
     simulate = doc.get("simulate", False)
     if type(simulate) is not bool:
         return None
+    bools = int("simulate" in doc)
     poses_in = doc.get("poses", [])
     if type(poses_in) is not list:
         return None
@@ -133,20 +139,21 @@ def _fast(raw: bytes) -> ObservationArrays | None:
         if got is None:
             return None
         poses.append(got)
+        bools += len(item.get("labels") or ())
     deviation = None
     dev = doc.get("deviation")
     if dev is not None:
         if type(dev) is not dict or not _DEVIATION_KEYS.issuperset(dev):
             return None
-        position = dev.get("position_mm")
-        if type(position) is not list or len(position) != 3:
-            return None
-        pos = _floats(position)
-        if pos is None:
+        pos = _numbers(dev.get("position_mm"), 1)
+        if pos is None or pos.shape != (3,):
             return None
         deviation = _reading(dev, position_mm=pos)
         if deviation is None:
             return None
+        bools += len(dev.get("labels") or ())
+    if raw.count(b"true") + raw.count(b"false") != bools:
+        return None
     return ObservationArrays(seq, segment, simulate, poses, deviation)
 
 
@@ -154,75 +161,67 @@ def _int_in(x: Any, hi: int) -> bool:
     return type(x) is int and 0 <= x <= hi
 
 
+def _array(xs: Any) -> NDArray[Any] | None:
+    """``np.array(xs)`` of a JSON list, or None when numpy refuses it (ragged rows)."""
+    if type(xs) is not list:
+        return None
+    try:
+        return np.array(xs)
+    except (ValueError, OverflowError):
+        return None
+
+
+def _numbers(xs: Any, ndim: int) -> NDArray[np.float64] | None:
+    """A JSON list of finite numbers (``ndim`` 1) or of rows of them (2) as float64
+    (booleans pass here: the caller's token count refuses them)."""
+    arr = _array(xs)
+    if arr is None:
+        return None
+    if arr.size == 0 and arr.ndim == 1:
+        return np.zeros((0, 3) if ndim == 2 else 0, dtype=np.float64)
+    if arr.ndim != ndim or arr.dtype not in (_F64, _I64, _BOOL):
+        return None
+    out = arr.astype(np.float64)
+    return out if np.isfinite(out).all() else None
+
+
+_F64, _I64, _BOOL = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
+
+
 def _reading(item: dict[str, Any], **extra: Any) -> ReadingArrays | None:
     """A reading's arrays if its fields and the model's cross-checks pass, else None."""
-    points_in = item.get("points_mm", [])
-    points = _points(points_in)
-    if points is None:
+    points = _numbers(item.get("points_mm", []), 2)
+    if points is None or points.shape[1] != 3:
         return None
     ids = None
     ids_in = item.get("lattice_ids")
     if ids_in is not None:
-        ids = _ints(ids_in, _MAX_LATTICE_ID)
-        if ids is None or len(points):
+        arr = _array(ids_in)
+        if arr is None or arr.ndim != 1 or len(points):
+            return None
+        if arr.size == 0:
+            ids = np.zeros(0, dtype=np.int64)
+        elif arr.dtype in (_I64, _BOOL) and arr.min() >= 0 and arr.max() <= _MAX_LATTICE_ID:
+            ids = arr.astype(np.int64)
+        else:
             return None
     labels_in, probs_in = item.get("labels"), item.get("probabilities")
     if labels_in is not None and probs_in is not None:
         return None
     values = None
     if labels_in is not None:
-        if type(labels_in) is not list or (labels_in and set(map(type, labels_in)) != {bool}):
+        arr = _array(labels_in)
+        if arr is None or arr.ndim != 1 or (arr.size and arr.dtype != _BOOL):
             return None
-        values = np.array(labels_in, dtype=np.float64).reshape(-1)
+        values = arr.astype(np.float64)
     elif probs_in is not None:
-        values = _floats(probs_in)
+        values = _numbers(probs_in, 1)
         if values is None or np.any(values < 0.0) or np.any(values > 1.0):
             return None
     n = len(points) if ids is None else len(ids)
     if (values is None and n) or (values is not None and len(values) != n):
         return None
     return ReadingArrays(points, ids, values, probs_in is not None, **extra)
-
-
-def _floats(xs: Any) -> NDArray[np.float64] | None:
-    """A list of finite JSON numbers as float64 (bools are not numbers here)."""
-    if type(xs) is not list:
-        return None
-    if not xs:
-        return np.zeros(0, dtype=np.float64)
-    if not _NUMBER.issuperset(set(map(type, xs))):
-        return None
-    try:
-        out = np.array(xs, dtype=np.float64)
-    except (OverflowError, ValueError):
-        return None
-    return out if np.isfinite(out).all() else None
-
-
-def _ints(xs: Any, hi: int) -> NDArray[np.int64] | None:
-    if type(xs) is not list:
-        return None
-    if not xs:
-        return np.zeros(0, dtype=np.int64)
-    if set(map(type, xs)) != {int}:
-        return None
-    try:
-        out = np.array(xs, dtype=np.int64)
-    except OverflowError:
-        return None
-    return out if out.min() >= 0 and out.max() <= hi else None
-
-
-def _points(xs: Any) -> NDArray[np.float64] | None:
-    """A list of 3-lists of finite numbers as an (n, 3) float64 array."""
-    if type(xs) is not list:
-        return None
-    if not xs:
-        return np.zeros((0, 3), dtype=np.float64)
-    if set(map(type, xs)) != {list} or set(map(len, xs)) != {3}:
-        return None
-    flat = _floats(list(itertools.chain.from_iterable(xs)))
-    return None if flat is None else flat.reshape(-1, 3)
 
 
 # ----------------------------------------------------------------------------- model path
