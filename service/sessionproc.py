@@ -93,7 +93,9 @@ class Host:
             except BaseException:
                 self._drop(session_id)  # its state may be half-changed: rebuild by replay
                 raise
-            follow = (lambda: after_observe(session)) if answer.status == 200 else None
+            follow = (
+                (lambda: after_observe(session)) if answer.status == 200 else session.spent.clear
+            )
             return answer, follow
         if op == "get":
             return Answer.json(200, session.public()), None
@@ -168,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     threadpool_limits(1)
     conf = json.loads(os.environ["ANATOMAP_SESSION_CONF"])
     _warm()
+    # No automatic collections: they would run inside a request (see _collect_garbage).
+    gc.disable()
     gc.freeze()
     host = Host(conf)
     reader = Connection(fd_in, writable=False)
@@ -205,15 +209,20 @@ def _collect_garbage() -> None:
     """Keep the cyclic collector off the answer path. A process holding sessions has
     millions of long-lived objects; a generation-2 collection triggered by a request's
     allocations (an observation body is tens of thousands of small lists) walks all of
-    them and took ~200 ms at paper scale (the p99 of a step). So after each request
-    everything alive is moved to the permanent generation (``gc.freeze``, cheap), and
-    every ``_FULL_GC_EVERY`` requests, after the answer is out, a full collection runs
-    once (cycles are rare here: arrays, dicts and lists are freed by reference count)."""
+    them and took ~200 ms at paper scale (the p99 of a step), and even the young
+    collections it triggers cost a parse a millisecond or two. So automatic collection
+    is off; after each request, once the answer is out, the objects it created are
+    collected (generation 0: everything since the last freeze, not the frozen heap) and
+    what is alive is moved to the permanent generation (``gc.freeze``, cheap); every
+    ``_FULL_GC_EVERY`` requests a full collection runs once (cycles are rare here:
+    arrays, dicts and lists are freed by reference count)."""
     global _served
     _served += 1
     if _served % _FULL_GC_EVERY == 0:
         gc.unfreeze()
         gc.collect()
+    else:
+        gc.collect(0)
     gc.freeze()
 
 

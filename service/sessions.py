@@ -46,6 +46,7 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 from pydantic import ValidationError
+from scipy.spatial import cKDTree
 
 from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
 from anatomap.planner.config import EpisodeConfig
@@ -288,6 +289,11 @@ class LiveSession:
         #: The observation log, open for appending once the first line is written.
         self._obs_fd: int | None = None
         self.plan_s = 0.0
+        #: What a request parsed, freed after its answer is sent (:func:`after_observe`).
+        self.spent: list[Any] = []
+        #: The reachable tumor point ids and their k-d tree (built on first use).
+        self._reach: NDArray[np.int64] | None = None
+        self._reach_tree: Any = None
         start_reading = spec.get("start_reading")
         if start_reading is not None or not self.has_truth:
             ids, values = _decode(start_reading)
@@ -333,13 +339,28 @@ class LiveSession:
     def _truth_hits_along(self, seg: Segment, n: int) -> list[NDArray[np.int64]]:
         """The reachable tumor points inside the cone of each of the segment's first
         ``n`` poses (the truth's detections, computed as the simulated sensor does)."""
-        if not self.has_truth:
-            return [np.zeros(0, dtype=np.int64)] * n
+        none = np.zeros(0, dtype=np.int64)
+        if not self.has_truth or not n:
+            return [none] * n
         tw = self.truth_world
+        if self._reach is None:
+            self._reach = np.flatnonzero(tw.tumor_reachable)
+            self._reach_tree = cKDTree(tw.tumor_points_mm[self._reach])
+        reach, tree = self._reach, self._reach_tree
+        if not len(reach):
+            return [none] * n
         apexes, axes, _ = seg.poses(tw)
-        reach = np.flatnonzero(tw.tumor_reachable)
-        pts = tw.tumor_points_mm[reach]
-        return [reach[tw.cone.contains(apexes[k], axes[k], pts)] for k in range(n)]
+        # Candidates within the cone's slant length of each apex (a k-d tree ball
+        # query for all poses at once), then the exact test on those only.
+        near = tree.query_ball_point(apexes[:n], r=tw.cone.slant_mm + 1e-6)
+        out = []
+        for k in range(n):
+            if not near[k]:
+                out.append(none)
+                continue
+            cand = reach[np.sort(np.asarray(near[k], dtype=np.int64))]
+            out.append(cand[tw.cone.contains(apexes[k], axes[k], tw.tumor_points_mm[cand])])
+        return out
 
     def ep_detected(self) -> NDArray[np.bool_]:
         ep = getattr(self, "ep", None)
@@ -807,7 +828,7 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
     t0 = time.perf_counter()
     sha = hashlib.sha256(raw).hexdigest()
     try:
-        obs = parse_observation(raw)
+        obs = parse_observation(raw, keep=session.spent)
     except ValidationError as exc:
         errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors()]
         return Answer.json(422, validation_body(errors))
@@ -858,7 +879,9 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
 
 
 def after_observe(session: LiveSession) -> None:
-    """The work that can follow the answer: the MCAP log and the SSE events."""
+    """The work that can follow the answer: freeing the parsed body, the MCAP log and
+    the SSE events."""
+    session.spent.clear()
     session.flush_log()
     ep = session.ep
     if ep.records:

@@ -89,10 +89,12 @@ class ObservationArrays:
     deviation: ReadingArrays | None
 
 
-def parse_observation(raw: bytes) -> ObservationArrays:
+def parse_observation(raw: bytes, keep: list[Any] | None = None) -> ObservationArrays:
     """The observation in ``raw``; raises pydantic's ``ValidationError`` (the 422's
-    errors, naming the field) when the body is not a valid observation."""
-    fast = _fast(raw)
+    errors, naming the field) when the body is not a valid observation. ``keep``: where
+    to put the parsed document (tens of thousands of Python objects) rather than free it
+    here, so the caller can free it after answering."""
+    fast = _fast(raw, keep)
     if fast is not None:
         return fast
     return _from_model(ObservationIn.model_validate_json(raw))
@@ -101,7 +103,7 @@ def parse_observation(raw: bytes) -> ObservationArrays:
 # ----------------------------------------------------------------------------- fast path
 
 
-def _fast(raw: bytes) -> ObservationArrays | None:
+def _fast(raw: bytes, keep: list[Any] | None = None) -> ObservationArrays | None:
     """The observation if the fast checks accept it, else None (the model decides).
 
     The number lists become arrays with numpy's own type inference (one pass in C): a
@@ -113,6 +115,8 @@ def _fast(raw: bytes) -> ObservationArrays | None:
         doc = orjson.loads(raw)
     except orjson.JSONDecodeError:
         return None
+    if keep is not None:
+        keep.append(doc)
     if type(doc) is not dict or not _OBS_KEYS.issuperset(doc):
         return None
     seq = doc.get("seq")
