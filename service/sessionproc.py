@@ -19,12 +19,15 @@ import contextlib
 import gc
 import os
 import pickle
+import queue
 import signal
 import sys
+import threading
 import time
 import traceback
 import uuid
 from collections import OrderedDict
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -46,6 +49,7 @@ class Host:
         self.max_live = int(conf["max_live"])
         self.limits = Limits(**conf["limits"])
         self.live: OrderedDict[str, Any] = OrderedDict()
+        self.after = _After(self)
 
     def _get(self, session_id: str) -> Any:
         from anatomap.service.sessions import load_session
@@ -66,6 +70,7 @@ class Host:
             old.close()
 
     def _drop(self, session_id: str) -> None:
+        self.after.drain()
         session = self.live.pop(session_id, None)
         if session is not None:
             with contextlib.suppress(Exception):
@@ -75,6 +80,9 @@ class Host:
         """(answer, follow-up work to run after the answer is sent)."""
         from anatomap.service.sessions import Answer, after_observe, create_session, observe
 
+        if op != "observe" or session_id not in self.live:
+            # Anything but a step on a live session may open, close or rewrite a log.
+            self.after.drain()
         if op == "ping":
             return Answer(200, b"{}"), None
         if op == "create":
@@ -93,10 +101,10 @@ class Host:
             except BaseException:
                 self._drop(session_id)  # its state may be half-changed: rebuild by replay
                 raise
-            follow = (
-                (lambda: after_observe(session)) if answer.status == 200 else session.spent.clear
-            )
-            return answer, follow
+            if answer.status == 200:
+                return answer, after_observe(session)
+            spent, session.spent = session.spent, []
+            return answer, spent.clear
         if op == "get":
             return Answer.json(200, session.public()), None
         if op == "map":
@@ -136,6 +144,33 @@ class Host:
             )
         message = safe_text(str(exc)).replace(str(self.store), "<store>")
         return Answer.json(status, {"detail": message, "error": type(exc).__name__})
+
+
+class _After:
+    """One thread for the work that follows answers (the MCAP log and SSE events of a
+    step: ~10 ms of fsyncs and compression, mostly outside the GIL), in order, so the
+    next request does not wait for it. :meth:`drain` waits until it is all done."""
+
+    def __init__(self, host: Host) -> None:
+        self.host = host
+        self.queue: queue.Queue[tuple[str, Callable[[], None]]] = queue.Queue()
+        threading.Thread(target=self._run, name="after-answer", daemon=True).start()
+
+    def submit(self, session_id: str, work: Callable[[], None]) -> None:
+        self.queue.put((session_id, work))
+
+    def drain(self) -> None:
+        self.queue.join()
+
+    def _run(self) -> None:
+        while True:
+            session_id, work = self.queue.get()
+            try:
+                work()
+            except Exception as exc:
+                self.host.error("events", session_id, exc)
+            finally:
+                self.queue.task_done()
 
 
 def _warm() -> None:
@@ -181,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             frame = reader.recv_bytes()
         except (EOFError, OSError):
+            host.after.drain()
             return 0  # the server closed the pipe (or died): done
         op, session_id, payload = pickle.loads(frame)
         t0 = time.perf_counter()
@@ -193,10 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         reply = (answer.status, answer.media_type, answer.body, ms, answer.timing)
         writer.send_bytes(pickle.dumps(reply))
         if follow is not None:
-            try:
-                follow()
-            except Exception as exc:
-                host.error("events", session_id, exc)
+            host.after.submit(session_id, follow)
         _collect_garbage()
 
 

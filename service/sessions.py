@@ -38,6 +38,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,7 +47,6 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 from pydantic import ValidationError
-from scipy.spatial import cKDTree
 
 from anatomap.planner.caching import SCENARIO_CACHE_SIZE, BoundedCache
 from anatomap.planner.config import EpisodeConfig
@@ -291,9 +291,9 @@ class LiveSession:
         self.plan_s = 0.0
         #: What a request parsed, freed after its answer is sent (:func:`after_observe`).
         self.spent: list[Any] = []
-        #: The reachable tumor point ids and their k-d tree (built on first use).
-        self._reach: NDArray[np.int64] | None = None
-        self._reach_tree: Any = None
+        #: The reachable tumor points (ids, mm) and a ball holding them (centre, radius
+        #: mm), computed on first use.
+        self._reach: tuple[NDArray[np.int64], NDArray[np.float64], NDArray, float] | None = None
         start_reading = spec.get("start_reading")
         if start_reading is not None or not self.has_truth:
             ids, values = _decode(start_reading)
@@ -344,23 +344,21 @@ class LiveSession:
             return [none] * n
         tw = self.truth_world
         if self._reach is None:
-            self._reach = np.flatnonzero(tw.tumor_reachable)
-            self._reach_tree = cKDTree(tw.tumor_points_mm[self._reach])
-        reach, tree = self._reach, self._reach_tree
+            reach = np.flatnonzero(tw.tumor_reachable)
+            pts = tw.tumor_points_mm[reach]
+            centre = pts.mean(axis=0) if len(pts) else np.zeros(3)
+            radius = float(np.linalg.norm(pts - centre, axis=1).max()) if len(pts) else 0.0
+            self._reach = (reach, pts, centre, radius)
+        reach, pts, centre, radius = self._reach
         if not len(reach):
             return [none] * n
         apexes, axes, _ = seg.poses(tw)
-        # Candidates within the cone's slant length of each apex (a k-d tree ball
-        # query for all poses at once), then the exact test on those only.
-        near = tree.query_ball_point(apexes[:n], r=tw.cone.slant_mm + 1e-6)
-        out = []
-        for k in range(n):
-            if not near[k]:
-                out.append(none)
-                continue
-            cand = reach[np.sort(np.asarray(near[k], dtype=np.int64))]
-            out.append(cand[tw.cone.contains(apexes[k], axes[k], tw.tumor_points_mm[cand])])
-        return out
+        # Only poses whose cone can reach the ball holding every reachable tumor point
+        # run the exact test (on all of them, as before); most are far from it.
+        near = np.linalg.norm(apexes[:n] - centre, axis=1) <= radius + tw.cone.slant_mm + 1e-6
+        return [
+            reach[tw.cone.contains(apexes[k], axes[k], pts)] if near[k] else none for k in range(n)
+        ]
 
     def ep_detected(self) -> NDArray[np.bool_]:
         ep = getattr(self, "ep", None)
@@ -878,19 +876,31 @@ def observe(session: LiveSession, raw: bytes) -> Answer:
     return Answer(200, body, timing=timing)
 
 
-def after_observe(session: LiveSession) -> None:
-    """The work that can follow the answer: freeing the parsed body, the MCAP log and
-    the SSE events."""
-    session.spent.clear()
-    session.flush_log()
+def after_observe(session: LiveSession) -> Callable[[], None]:
+    """The work that can follow an observation's answer: freeing the parsed body, the
+    MCAP log of its iterations and the SSE events. What it writes is taken now (in the
+    request's thread: the deferred iteration views, whose arrays the episode replaces
+    and never changes in place, the last record, the state); the returned function
+    writes it, later and possibly in another thread, which must be done before the
+    session's log is used again (:class:`anatomap.service.sessionproc.Host` drains)."""
+    views, session._views = session._views, []
+    spent, session.spent = session.spent, []
     ep = session.ep
-    if ep.records:
-        rec = dataclasses.asdict(ep.records[-1])
-        append_event(session.files.events, {"type": "iteration", **_jsonable(rec)})
-    if ep.done:
-        append_event(
-            session.files.events, {"type": "state", "state": "done", "stop_reason": ep.stop_reason}
-        )
+    log, events = session.log, session.files.events
+    last = ep.records[-1] if ep.records else None
+    done, stop_reason = ep.done, ep.stop_reason
+
+    def run() -> None:
+        spent.clear()
+        if log is not None:
+            for view in views:
+                log.iteration(view)
+        if last is not None:
+            append_event(events, {"type": "iteration", **_jsonable(dataclasses.asdict(last))})
+        if done:
+            append_event(events, {"type": "state", "state": "done", "stop_reason": stop_reason})
+
+    return run
 
 
 def _jsonable(doc: dict[str, Any]) -> dict[str, Any]:

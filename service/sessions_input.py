@@ -306,7 +306,7 @@ class Snapper:
         lat = world.lattice
         # Points outside the box are refused; put them at the origin so that the cell
         # arithmetic stays finite.
-        safe = np.where(self._outside[:, None], lat.origin_mm, pts)
+        safe = np.where(self._outside[:, None], lat.origin_mm, pts) if self._outside.any() else pts
         cell = np.rint((safe - lat.origin_mm) / lat.spacing_mm).astype(np.int64)
         self._off = np.linalg.norm(safe - (lat.origin_mm + cell * lat.spacing_mm), axis=1)
         self._far = self._off > self.tolerance_mm

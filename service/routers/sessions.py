@@ -78,6 +78,20 @@ def _exists(settings: Settings, session_id: str) -> Path:
     return d
 
 
+async def _call(
+    request: Request, settings: Settings, op: str, session_id: str, payload: Any = None
+) -> Response:
+    """A request on a stored session: the check that it exists and the call to its
+    process, in one hop off the event loop."""
+    host = _host(request)
+
+    def call() -> Reply:
+        _exists(settings, session_id)
+        return host.call_sync(op, session_id, payload)
+
+    return _reply(await asyncio.to_thread(call))
+
+
 def _reply(reply: Reply) -> Response:
     headers = {"X-Session-Process-Ms": f"{reply.process_ms:.2f}"}
     if reply.timing:
@@ -174,14 +188,12 @@ async def post_observation(
     raw = await request.body()
     if not raw:
         raise ConfigError("body: an observation (JSON) is required")
-    await asyncio.to_thread(_exists, settings, session_id)
-    return _reply(await _host(request).call("observe", session_id, raw))
+    return await _call(request, settings, "observe", session_id, raw)
 
 
 @router.get("/{session_id}", response_model=SessionPublic, responses=_404)
 async def read_session(session_id: SessionId, request: Request, settings: SettingsDep) -> Response:
-    await asyncio.to_thread(_exists, settings, session_id)
-    return _reply(await _host(request).call("get", session_id))
+    return await _call(request, settings, "get", session_id)
 
 
 @router.get(
@@ -202,9 +214,8 @@ async def session_map(
 ) -> Response:
     """The map now: ``query_points_mm``, ``occupancy``, ``std``, ``ei``, ``observed`` as
     JSON, or as a NumPy ``.npz`` with ``Accept: application/x-npz``."""
-    await asyncio.to_thread(_exists, settings, session_id)
     npz = "application/x-npz" in (accept or "")
-    return _reply(await _host(request).call("map", session_id, npz))
+    return await _call(request, settings, "map", session_id, npz)
 
 
 @router.get(
@@ -215,8 +226,7 @@ async def session_result(
     session_id: SessionId, request: Request, settings: SettingsDep
 ) -> Response:
     """The trial record (``results.json`` trial format) of a finished scenario session."""
-    await asyncio.to_thread(_exists, settings, session_id)
-    return _reply(await _host(request).call("result", session_id))
+    return await _call(request, settings, "result", session_id)
 
 
 @router.delete("/{session_id}", responses=_404)
