@@ -19,6 +19,7 @@ pose cost as much again: a third of a step. Here:
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,11 +107,13 @@ def parse_observation(raw: bytes, keep: list[Any] | None = None) -> ObservationA
 def _fast(raw: bytes, keep: list[Any] | None = None) -> ObservationArrays | None:
     """The observation if the fast checks accept it, else None (the model decides).
 
-    The number lists become arrays with numpy's own type inference (one pass in C): a
-    list that holds anything but numbers (a string, a null, a nested list, a ragged row)
-    does not give a float or integer array and is refused. JSON's booleans are the one
-    thing numpy would take for numbers, so the literal ``true``/``false`` tokens of the
-    body are counted: exactly as many as the labels (and ``simulate``) hold, or refused."""
+    The number lists become arrays in one pass in C (``np.fromiter`` for the points,
+    numpy's type inference for the rest): a list holding anything but numbers (a null,
+    a nested list, a ragged row, an object) gives no finite float or integer array and
+    is refused. Two things numpy would take for numbers are excluded by counting
+    tokens in the body: JSON's booleans (exactly as many ``true``/``false`` as the
+    labels and ``simulate`` hold) and strings (exactly two ``"`` per key: an accepted
+    body has no string values)."""
     try:
         doc = orjson.loads(raw)
     except orjson.JSONDecodeError:
@@ -129,6 +132,7 @@ def _fast(raw: bytes, keep: list[Any] | None = None) -> ObservationArrays | None
     if type(simulate) is not bool:
         return None
     bools = int("simulate" in doc)
+    keys = len(doc)
     poses_in = doc.get("poses", [])
     if type(poses_in) is not list:
         return None
@@ -144,6 +148,7 @@ def _fast(raw: bytes, keep: list[Any] | None = None) -> ObservationArrays | None
             return None
         poses.append(got)
         bools += len(item.get("labels") or ())
+        keys += len(item)
     deviation = None
     dev = doc.get("deviation")
     if dev is not None:
@@ -156,7 +161,8 @@ def _fast(raw: bytes, keep: list[Any] | None = None) -> ObservationArrays | None
         if deviation is None:
             return None
         bools += len(dev.get("labels") or ())
-    if raw.count(b"true") + raw.count(b"false") != bools:
+        keys += len(dev)
+    if raw.count(b'"') != 2 * keys or raw.count(b"true") + raw.count(b"false") != bools:
         return None
     return ObservationArrays(seq, segment, simulate, poses, deviation)
 
@@ -192,10 +198,26 @@ def _numbers(xs: Any, ndim: int) -> NDArray[np.float64] | None:
 _F64, _I64, _BOOL = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.bool_)
 
 
+def _points(xs: Any) -> NDArray[np.float64] | None:
+    """A JSON list of 3-lists of finite numbers as (n, 3) float64 (booleans and strings
+    pass here: the caller's token counts refuse them; a null becomes NaN, refused)."""
+    if type(xs) is not list:
+        return None
+    if not xs:
+        return np.zeros((0, 3), dtype=np.float64)
+    try:
+        if set(map(len, xs)) != {3}:
+            return None
+        out = np.fromiter(itertools.chain.from_iterable(xs), np.float64, 3 * len(xs))
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return out.reshape(-1, 3) if np.isfinite(out).all() else None
+
+
 def _reading(item: dict[str, Any], **extra: Any) -> ReadingArrays | None:
     """A reading's arrays if its fields and the model's cross-checks pass, else None."""
-    points = _numbers(item.get("points_mm", []), 2)
-    if points is None or points.shape[1] != 3:
+    points = _points(item.get("points_mm", []))
+    if points is None:
         return None
     ids = None
     ids_in = item.get("lattice_ids")
