@@ -13,12 +13,13 @@ Files, under ``<data_dir>/sessions/<id>/``:
 ====================  =====================================================================
 ``session.json``      the creation request, normalised (scenario or inline workspace,
                       method, config, seed, start vertex, start reading); written atomically
-``observations.jsonl``  the observation log, the session's source of truth: one fsync'd
-                      line per applied observation (its ``seq``, the body's sha256, the
-                      normalised readings: lattice ids and labels or probabilities per
-                      pose, the deviation vertex), appended before the answer is sent; a
-                      torn last line is cut
-``events.jsonl``      SSE events (``state``, ``iteration``), as for jobs
+``observations.jsonl``  the observation log, the session's source of truth: one line per
+                      applied observation (its ``seq``, the body's sha256, the answer's
+                      sha256, the normalised readings: lattice ids and labels or
+                      probabilities per pose, the deviation vertex), on disk
+                      (``fdatasync``) before the answer is sent; a torn last line is cut
+``events.jsonl``      SSE events (``state``, ``iteration``), as for jobs, written after
+                      the answer (as is the MCAP log: both derive from the observations)
 ``log.mcap``          the Foxglove log (the job channels), rewritten when a session is
                       rebuilt; ``.size`` sidecar while it is open
 ====================  =====================================================================

@@ -4,7 +4,8 @@
 owning the sessions whose id hashes to it. A request is one pickled frame to the
 session's process and one back, sent from a thread (``asyncio.to_thread``), so the event
 loop only moves bytes: observation bodies are parsed and validated in the session
-process, never on the loop. One lock per process keeps one request in flight on it.
+process, never on the loop. One lock per process keeps one request in flight on it, granted
+first come, first served.
 
 A process that dies (or exceeds ``ANATOMAP_SESSION_TIMEOUT_S`` on one request) is
 replaced; its sessions are rebuilt from their files when next asked for, and a request
@@ -14,6 +15,7 @@ cut off by the death is sent once more (observations are idempotent per ``seq``)
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import logging
@@ -47,11 +49,38 @@ class Reply:
     timing: str = ""
 
 
+class _FifoLock:
+    """A lock granted in the order it was asked for. ``threading.Lock`` is not fair:
+    with ten sessions posting to one process, a request could lose the race for it
+    again and again (a p99 of several times the p50); here each waits its turn."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._waiters: collections.deque[threading.Event] = collections.deque()
+        self._held = False
+
+    def __enter__(self) -> None:
+        with self._guard:
+            if not self._held:
+                self._held = True
+                return
+            turn = threading.Event()
+            self._waiters.append(turn)
+        turn.wait()  # the holder hands the lock over (it stays held)
+
+    def __exit__(self, *exc: object) -> None:
+        with self._guard:
+            if self._waiters:
+                self._waiters.popleft().set()
+            else:
+                self._held = False
+
+
 class _Proc:
     def __init__(self, index: int, settings: Settings) -> None:
         self.index = index
         self.settings = settings
-        self.lock = threading.Lock()
+        self.lock = _FifoLock()
         self.proc: subprocess.Popen[bytes] | None = None
         self.send: Connection | None = None
         self.recv: Connection | None = None

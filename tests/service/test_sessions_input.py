@@ -350,3 +350,26 @@ def test_the_fast_path_takes_well_formed_bodies() -> None:
     deviation, simulate) do not fall back to the model."""
     for doc in (_good(), {"seq": 0, "simulate": True}, {"seq": 1, "segment": None}):
         assert _fast(_raw(doc)) is not None, doc
+
+
+def test_the_session_process_lock_is_first_come_first_served() -> None:
+    """Threads waiting on one session process get it in the order they asked."""
+    import threading
+    import time
+
+    from anatomap.service.sessions_host import _FifoLock
+
+    lock, order = _FifoLock(), []
+    lock.__enter__()
+    threads = []
+    for k in range(8):
+        t = threading.Thread(
+            target=lambda k=k: (lock.__enter__(), order.append(k), lock.__exit__())
+        )
+        t.start()
+        threads.append(t)
+        time.sleep(0.02)  # each is waiting before the next asks
+    lock.__exit__()
+    for t in threads:
+        t.join(5)
+    assert order == list(range(8))
