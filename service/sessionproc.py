@@ -207,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     _warm()
     # No automatic collections: they would run inside a request (see _collect_garbage).
     gc.disable()
+    # A request arriving while the after-answer thread runs Python code waits for the
+    # GIL up to one switch interval (5 ms by default): keep that wait short.
+    sys.setswitchinterval(0.001)
     gc.freeze()
     host = Host(conf)
     reader = Connection(fd_in, writable=False)
