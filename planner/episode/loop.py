@@ -811,10 +811,10 @@ class Episode:
                 break
             got = readings[k : k + n]
             k += len(got)
-            # The edge's pose apexes, as World.edge_poses interpolates them (without
-            # the simulated sensor's cone lookups, which a reported edge does not need).
+            # The edge's pose apexes (without the simulated sensor's cone lookups,
+            # which a reported edge does not need).
+            apexes = self.world.edge_apexes(u, v, n)
             a, b = self.world.positions_mm[u], self.world.positions_mm[v]
-            apexes = a + (np.arange(1, n + 1) / n)[:, None] * (b - a)
             if len(got) == n:
                 res = _poses_result(got)
                 if self._traverse(u, v, n, res, apexes, reached):

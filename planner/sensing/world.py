@@ -353,10 +353,17 @@ class World:
         has travelled before is a lookup."""
         return self._edge_poses.get_or_create((u, v, n), lambda: self._make_edge(u, v, n))
 
+    def edge_apexes(self, u: int, v: int, n: int) -> NDArray[np.float64]:
+        """The apexes of the ``n`` poses ``t = 1/n … 1`` along edge ``u → v`` (n, 3)."""
+        a, b = self.positions_mm[u], self.positions_mm[v]
+        t = np.arange(1, n + 1) / n
+        out: NDArray[np.float64] = a + t[:, None] * (b - a)
+        return out
+
     def _make_edge(self, u: int, v: int, n: int) -> _EdgePoses:
         a, b = self.positions_mm[u], self.positions_mm[v]
         t = np.arange(1, n + 1) / n
-        apexes = a + t[:, None] * (b - a)
+        apexes = self.edge_apexes(u, v, n)
         axes = (1 - t)[:, None] * self.normals[u] + t[:, None] * self.normals[v]
         axes /= np.linalg.norm(axes, axis=1, keepdims=True)
         pose, ids = self.lattice.cone_points(self.cone, apexes, axes)
