@@ -212,6 +212,14 @@ def _poses_result(poses: list[SensingResult]) -> SensingResult:
     )
 
 
+def _union(a: NDArray[np.int64], b: NDArray[np.int64], n: int) -> NDArray[np.int64]:
+    """``np.union1d(a, b)`` of ids in ``0 … n − 1`` by a mask (no sort)."""
+    mask = np.zeros(n, dtype=bool)
+    mask[a] = True
+    mask[b] = True
+    return np.flatnonzero(mask)
+
+
 def start_vertex_for(scenario: Scenario, seed: int) -> int:
     """The start vertex drawn uniformly from the workspace with ``seed``."""
     rng = np.random.default_rng([int(seed), 0x57A27])
@@ -491,7 +499,7 @@ class Episode:
         if changed is None or self._stale is None or not np.isfinite(self._best_f):
             self._stale = None
         else:
-            self._stale = np.union1d(self._stale, changed)
+            self._stale = _union(self._stale, changed, self.map.n_hinges)
         self._track_lesions()
         return len(seen)
 
@@ -566,7 +574,7 @@ class Episode:
         else:
             if known:  # newly observed points lose their EI even if the map missed them
                 newly = np.flatnonzero(self.observed & ~self._ei_observed)
-                rows = np.union1d(rows, newly)
+                rows = _union(rows, newly, len(self.observed))
             ei = self.ei.copy()
             ei[rows] = expected_improvement(p[rows], std[rows], best, xi)
             if known:
@@ -604,7 +612,7 @@ class Episode:
             gain = np.asarray(w.incidence @ new_w).ravel()
         else:
             newly = np.flatnonzero(self.observed & ~self._stop_observed)
-            changed = np.union1d(rows, newly)
+            changed = _union(rows, newly, len(self.observed))
             delta = new_w[changed] - self._stop_w[changed]
             nz = delta != 0
             csc = w.incidence_csc  # A[:, cols] @ x without slicing A (scipy's sums)
