@@ -272,6 +272,22 @@ class World:
         )
 
     # ------------------------------------------------------------------ helpers
+    def prepare(self) -> World:
+        """Build now what episodes would otherwise build lazily on their first
+        iterations — the incidence by column and by lattice cell, the lattice features
+        by hinge, the tumor chunks and features, the distance graph, the map's coupling
+        pattern — so no planning step pays for them (a session's first steps would).
+        Returns the world. :func:`build_world` calls it."""
+        self.geometry.incidence_csc  # noqa: B018 - build the caches
+        self.geometry.incidence_cells  # noqa: B018
+        self.geometry.distance_matrix  # noqa: B018
+        self.phi_csc  # noqa: B018
+        self._tumor_chunks()
+        if len(self.tumor_points_mm):
+            self.tumor_phi  # noqa: B018
+        self.new_map()
+        return self
+
     def new_map(self) -> HilbertMap:
         a = self.scenario.anatomy
         return HilbertMap(a.box_min_mm, a.box_max_mm, self.config.map)
@@ -582,6 +598,7 @@ _WORLDS: BoundedCache[tuple[str, str], World] = BoundedCache(WORLD_CACHE_SIZE)
 def build_world(scenario: Scenario, config: EpisodeConfig) -> World:
     """The :class:`World` of ``scenario`` under ``config``'s sensor and map settings
     (cached per process, the :data:`~anatomap.planner.caching.WORLD_CACHE_SIZE` most
-    recently used; the cache holds the scenario, so its ``id()`` stays unique)."""
+    recently used; the cache holds the scenario, so its ``id()`` stays unique), with
+    its lazy structures built (:meth:`World.prepare`)."""
     key = (f"{scenario.id}:{id(scenario)}", repr((config.sensor, config.map)))
-    return _WORLDS.get_or_create(key, lambda: World(scenario, config))
+    return _WORLDS.get_or_create(key, lambda: World(scenario, config).prepare())
