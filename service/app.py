@@ -23,6 +23,7 @@ from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import install_error_handlers
 from anatomap.service.guard import RequestGuard
 from anatomap.service.jobstore import JobStore
+from anatomap.service.jobwriter import JobWriter
 from anatomap.service.routers import health, jobs, scenarios, sessions
 from anatomap.service.sessions_host import SessionHost
 from anatomap.service.settings import Settings
@@ -43,16 +44,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings.ensure_dirs()
     store = JobStore(settings.database)
     dispatcher = Dispatcher(settings, store)
+    writer = JobWriter(store, settings.jobs_dir, dispatcher.wake)
     session_host = SessionHost(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        await dispatcher.start()
+        await dispatcher.start()  # recovery first: no submission is accepted before it
+        writer.start()
         session_host.start()
         try:
             yield
         finally:
-            await dispatcher.stop()  # first: running jobs are re-queued as before
+            await asyncio.to_thread(writer.stop)  # what was handed over is written
+            await dispatcher.stop()  # then: running jobs are re-queued as before
             await asyncio.to_thread(session_host.stop)
 
     app = FastAPI(
@@ -68,6 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.job_store = store
     app.state.dispatcher = dispatcher
+    app.state.job_writer = writer
     app.state.session_host = session_host
     install_error_handlers(app)
     app.add_middleware(ServerTiming)

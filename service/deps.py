@@ -19,9 +19,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import Unauthorized
 from anatomap.service.jobstore import JobStore
+from anatomap.service.jobwriter import JobWriter
 from anatomap.service.settings import Settings
 
-__all__ = ["DispatcherDep", "JobStoreDep", "SettingsDep", "require_token"]
+__all__ = ["DispatcherDep", "JobStoreDep", "JobWriterDep", "SettingsDep", "require_token"]
 
 
 async def get_settings(request: Request) -> Settings:
@@ -39,9 +40,15 @@ async def get_dispatcher(request: Request) -> Dispatcher:
     return dispatcher
 
 
+async def get_job_writer(request: Request) -> JobWriter:
+    writer: JobWriter = request.app.state.job_writer
+    return writer
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 JobStoreDep = Annotated[JobStore, Depends(get_job_store)]
 DispatcherDep = Annotated[Dispatcher, Depends(get_dispatcher)]
+JobWriterDep = Annotated[JobWriter, Depends(get_job_writer)]
 
 _bearer = HTTPBearer(auto_error=False, description="One of ANATOMAP_API_TOKENS, when set.")
 

@@ -42,7 +42,7 @@ def recover(settings: Settings, store: JobStore) -> dict[str, int]:
     counts = {"requeued": 0, "failed": 0, "finished": 0, "orphans_removed": 0}
     counts["orphans_removed"] = _remove_orphans(settings, store)
     for job in store.list(state="queued", limit=1_000_000):
-        repair(JobFiles.of(settings.jobs_dir, job.id).events)
+        _restore_queued_log(JobFiles.of(settings.jobs_dir, job.id), job)
     for job in store.list(state="running", limit=1_000_000):
         files = JobFiles.of(settings.jobs_dir, job.id)
         files.dir.mkdir(parents=True, exist_ok=True)
@@ -75,6 +75,19 @@ def recover(settings: Settings, store: JobStore) -> dict[str, int]:
             _record(settings, store, job, "failed", reason)
             counts["failed"] += 1
     return counts
+
+
+def _restore_queued_log(files: JobFiles, job: Job) -> None:
+    """A queued job's row is its acceptance record (:mod:`anatomap.service.jobwriter`):
+    its first event line is not fsync'd on its own, so after a power cut the folder or
+    the line may be gone. Cut a torn line; write the ``queued`` line again if none is left."""
+    files.dir.mkdir(parents=True, exist_ok=True)
+    repair(files.events)
+    if next(read_events(files.events), None) is None:
+        append_event(
+            files.events,
+            {"type": "state", "state": "queued", "kind": job.kind, "reason": "log restored"},
+        )
 
 
 def _remove_orphans(settings: Settings, store: JobStore) -> int:

@@ -16,16 +16,29 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EVENTS", "TERMINAL_STATES", "EventTail", "append_event", "read_events", "repair"]
+__all__ = [
+    "EVENTS",
+    "TERMINAL_STATES",
+    "EventTail",
+    "append_event",
+    "event_line",
+    "read_events",
+    "repair",
+]
 
 EVENTS = "events.jsonl"
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
 
 
+def event_line(event: dict[str, Any], *, t: float | None = None) -> bytes:
+    """``event`` plus its wall-clock time ``t`` (now, by default) as one JSON line."""
+    record = {"t": time.time() if t is None else t, **event}
+    return (json.dumps(record, separators=(",", ":"), default=str) + "\n").encode()
+
+
 def append_event(path: Path, event: dict[str, Any]) -> None:
     """Append ``event`` (plus a wall-clock ``t``) as one line and fsync it."""
-    record = {"t": time.time(), **event}
-    line = (json.dumps(record, separators=(",", ":"), default=str) + "\n").encode()
+    line = event_line(event)
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         os.write(fd, line)

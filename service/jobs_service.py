@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -12,11 +11,11 @@ from anatomap.planner.budget import ScenarioSize, WorkLimitExceeded, check_work
 from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
 from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import read_manifest, scenario_dir
-from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import JobConflict, JobNotFound
 from anatomap.service.eventlog import append_event
 from anatomap.service.jobfiles import JobFiles
-from anatomap.service.jobstore import Job, JobStore, QueueFull
+from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.jobwriter import JobWriter
 from anatomap.service.models import JobCreate, JobPublic, Progress
 from anatomap.service.settings import LIMIT_ENV, Settings
 
@@ -83,39 +82,23 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
     }
 
 
-def enqueue(
+async def enqueue(
     settings: Settings,
-    store: JobStore,
-    dispatcher: Dispatcher,
+    writer: JobWriter,
     job_id: str,
     kind: str,
     params: dict[str, Any],
     *,
     cleanup: Path | None = None,
 ) -> Job:
-    """Make the job durable (event log, then database row), then wake the dispatcher.
+    """Make the job durable and wake the dispatcher (:class:`~anatomap.service.jobwriter.JobWriter`:
+    one SQLite commit for every submission waiting, its row the acceptance record).
 
-    When this returns, the job survives a crash: that is what the 202 promises.
+    When this returns, the job survives a crash: that is what the 202 promises. A full
+    queue raises :class:`QueueFull` (429) with nothing written; ``cleanup`` (an upload
+    folder) is removed whenever the job is not accepted.
     """
-    queued = store.count("queued")
-    if queued >= settings.max_queue:
-        # A cheap early refusal (no files written and removed again); the insert's
-        # group commit below stays the authority when submissions race.
-        raise QueueFull(
-            f"the job queue is full ({queued} queued, limit {settings.max_queue}); retry later"
-        )
-    files = JobFiles.of(settings.jobs_dir, job_id)
-    files.dir.mkdir(parents=True, exist_ok=False)
-    try:
-        append_event(files.events, {"type": "state", "state": "queued", "kind": kind})
-        job = store.create(job_id, kind, params, max_queue=settings.max_queue)
-    except BaseException:
-        shutil.rmtree(files.dir, ignore_errors=True)
-        if cleanup is not None:
-            shutil.rmtree(cleanup, ignore_errors=True)
-        raise
-    dispatcher.wake()
-    return job
+    return await writer.submit(job_id, kind, params, max_queue=settings.max_queue, cleanup=cleanup)
 
 
 def get_job(store: JobStore, job_id: str) -> Job:
@@ -174,7 +157,9 @@ def _progress(files: JobFiles, attempt: int) -> Progress:
     return Progress()
 
 
-def public_job(settings: Settings, job: Job) -> JobPublic:
+def public_job(settings: Settings, job: Job, *, progress: Progress | None = None) -> JobPublic:
+    """The job as the API shows it; ``progress`` when the caller knows it (a job just
+    accepted has none), else read from the end of its event log."""
     files = JobFiles.of(settings.jobs_dir, job.id)
     base = f"/jobs/{job.id}"
     started, finished = job.started_at, job.finished_at
@@ -198,7 +183,7 @@ def public_job(settings: Settings, job: Job) -> JobPublic:
         attempts=job.attempts,
         cancel_requested=job.cancel_requested,
         error=job.error,
-        progress=_progress(files, job.attempts),
+        progress=_progress(files, job.attempts) if progress is None else progress,
         timings=timings,
         summary=job.summary,
         links=links,

@@ -117,6 +117,13 @@ class JobStore:
         yield db
 
     @contextmanager
+    def write_transaction(self) -> Iterator[sqlite3.Connection]:
+        """One ``BEGIN IMMEDIATE`` transaction on this thread's connection, committed
+        (durably: ``synchronous=FULL``) when the block ends, rolled back if it raises."""
+        with self._transaction() as db:
+            yield db
+
+    @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
         with self._write_lock, self._connect() as db:
             db.execute("BEGIN IMMEDIATE")

@@ -8,12 +8,12 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 
-from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
+from anatomap.service.deps import JobStoreDep, JobWriterDep, SettingsDep
 from anatomap.service.errors import JobConflict, JobNotFound
 from anatomap.service.jobfiles import JOB_ID_PATTERN, JobFiles
 from anatomap.service.jobs_service import cancel, enqueue, get_job, public_job, sense_params
 from anatomap.service.jobstore import Job, JobStore
-from anatomap.service.models import INVALID_INPUT, JobCreate, JobList, JobPublic
+from anatomap.service.models import INVALID_INPUT, JobCreate, JobList, JobPublic, Progress
 from anatomap.service.streams import last_event_after, mcap_tail, sse_events
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=INVALID_INPUT)
@@ -50,13 +50,13 @@ _JOB_LINKS = {
         429: {"description": "queue full"},
     },
 )
-def create_job(
-    body: JobCreate, settings: SettingsDep, store: JobStoreDep, dispatcher: DispatcherDep
-) -> JobPublic:
+async def create_job(body: JobCreate, settings: SettingsDep, writer: JobWriterDep) -> JobPublic:
     """Queue a sensing episode; 202 once the job is on disk."""
+    # On the event loop, not in the thread pool: the checks are cheap (a cached manifest,
+    # arithmetic) and the durable write happens on the job writer's thread.
     params = sense_params(settings, body)
-    job = enqueue(settings, store, dispatcher, JobStore.new_id(), "sense", params)
-    return public_job(settings, job)
+    job = await enqueue(settings, writer, JobStore.new_id(), "sense", params)
+    return public_job(settings, job, progress=Progress())
 
 
 @router.get("", response_model=JobList)

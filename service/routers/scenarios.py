@@ -13,7 +13,7 @@ from fastapi.responses import FileResponse
 from anatomap.pipeline.validation import Plausibility
 from anatomap.planner.errors import AnatomapError, ScenarioNotFound
 from anatomap.planner.scenario import list_scenarios, scenario_dir, validate_scenario_id
-from anatomap.service.deps import DispatcherDep, JobStoreDep, SettingsDep
+from anatomap.service.deps import JobWriterDep, SettingsDep
 from anatomap.service.errors import UploadError
 from anatomap.service.jobs_service import enqueue, manifest_of, public_job
 from anatomap.service.jobstore import JobStore
@@ -21,6 +21,7 @@ from anatomap.service.models import (
     INVALID_INPUT,
     SCENARIO_ID_PATTERN,
     JobPublic,
+    Progress,
     ScenarioList,
     ScenarioPublic,
 )
@@ -119,7 +120,7 @@ def get_surface(scenario_id: ScenarioId, settings: SettingsDep) -> FileResponse:
     },
 )
 async def upload_scenario(
-    request: Request, settings: SettingsDep, store: JobStoreDep, dispatcher: DispatcherDep
+    request: Request, settings: SettingsDep, writer: JobWriterDep
 ) -> JobPublic:
     """Upload a volume + segmentation NIfTI pair (fields ``volume``, ``segmentation``,
     optional ``case_id``); 202 with the ingestion job. The headers are checked before the
@@ -145,10 +146,8 @@ async def upload_scenario(
     except BaseException:
         shutil.rmtree(pair.dir, ignore_errors=True)
         raise
-    job = await asyncio.to_thread(
-        enqueue, settings, store, dispatcher, job_id, "ingest", params, cleanup=pair.dir
-    )
-    return public_job(settings, job)
+    job = await enqueue(settings, writer, job_id, "ingest", params, cleanup=pair.dir)
+    return public_job(settings, job, progress=Progress())
 
 
 def _check_headers(pair: UploadedPair, limits: Plausibility) -> None:

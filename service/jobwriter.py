@@ -1,0 +1,265 @@
+"""The one writer of new jobs: a thread that accepts submissions in batches.
+
+A submission (``POST /jobs``, ``POST /scenarios``) is validated on the event loop and
+then handed to :class:`JobWriter`; the route awaits its future and answers 202 once the
+future resolves. The writer thread takes every submission waiting, and for the batch:
+
+1. opens one SQLite write transaction (``BEGIN IMMEDIATE``) and counts the queued jobs
+   there, so the queue limit (429) is exact whatever else changes the queue;
+2. for each submission the limit admits, creates the job folder, writes its ``queued``
+   event line and inserts its row (a refused one writes nothing);
+3. commits: one WAL fsync (``synchronous=FULL``) for the whole batch;
+4. resolves the futures and wakes the dispatcher.
+
+Durability. The committed row, which holds the whole job spec, is the acceptance record:
+a 202 is only sent after the commit that holds it. The event line is written before the
+commit but not fsync'd on its own; a crash that kills the process (``kill -9``) loses
+nothing the kernel already has, and after a power cut :func:`anatomap.service.dispatcher.recover`
+writes the ``queued`` line again for any queued job whose log lost it. A crash before
+the commit leaves a folder without a row: recovery removes it (no 202 was sent).
+
+Why a thread, not the route's own thread: the old path ran each submission in FastAPI's
+thread pool, where 20 concurrent submitters queued for a pool thread and then contended
+for the store's lock and the GIL, and paid one event-line fsync each. Here the route
+never leaves the event loop, and the fsyncs are one per batch.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import queue
+import shutil
+import sqlite3
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from anatomap.service.eventlog import event_line
+from anatomap.service.jobfiles import JobFiles
+from anatomap.service.jobstore import Job, JobStore, QueueFull
+
+__all__ = ["JobWriter", "WriterStopped"]
+
+log = logging.getLogger("anatomap.service")
+
+
+class WriterStopped(RuntimeError):
+    """The server is shutting down; no job is accepted any more."""
+
+
+@dataclass
+class _Submission:
+    job_id: str
+    kind: str
+    params: dict[str, Any]
+    max_queue: int
+    cleanup: Path | None
+    future: Future[Job] = field(default_factory=Future)
+
+
+_STOP = object()
+
+
+class JobWriter:
+    """Accepts new jobs durably, in batches, on one thread.
+
+    Parameters
+    ----------
+    store : JobStore
+        The job database.
+    jobs_dir : Path
+        Where job folders go (``<jobs_dir>/<job id>/``).
+    on_accepted : callable
+        Called (from the writer thread) after a batch with accepted jobs has committed:
+        the dispatcher's ``wake``.
+    """
+
+    def __init__(self, store: JobStore, jobs_dir: Path, on_accepted: Callable[[], None]) -> None:
+        self.store = store
+        self.jobs_dir = jobs_dir
+        self.on_accepted = on_accepted
+        self._queue: queue.SimpleQueue[_Submission | object] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._lock = threading.Lock()
+        #: Sizes of the batches written so far (for benchmarks and tests).
+        self.batches = 0
+        self.batched_jobs = 0
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="anatomap-job-writer", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Finish every submission already handed over, then end the thread."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._queue.put(_STOP)
+        if self._thread is not None:
+            self._thread.join()
+
+    def submit_nowait(
+        self,
+        job_id: str,
+        kind: str,
+        params: dict[str, Any],
+        *,
+        max_queue: int,
+        cleanup: Path | None = None,
+    ) -> Future[Job]:
+        """Hand a validated job over; the future gives the queued :class:`Job` once it is
+        committed, or raises :class:`QueueFull` (nothing written) or the write's error."""
+        sub = _Submission(job_id, kind, params, max_queue, cleanup)
+        with self._lock:
+            if self._closed:
+                raise WriterStopped("the server is shutting down; retry later")
+            self._queue.put(sub)
+        return sub.future
+
+    async def submit(
+        self,
+        job_id: str,
+        kind: str,
+        params: dict[str, Any],
+        *,
+        max_queue: int,
+        cleanup: Path | None = None,
+    ) -> Job:
+        future = self.submit_nowait(job_id, kind, params, max_queue=max_queue, cleanup=cleanup)
+        # Not cancelled with the request: a client that leaves after handing a job over
+        # may still have it accepted (as if the 202 were lost on the way back).
+        return await asyncio.shield(asyncio.wrap_future(future))
+
+    # ------------------------------------------------------------------ the thread
+
+    def _run(self) -> None:
+        stopping = False
+        while not stopping:
+            batch: list[_Submission] = []
+            item = self._queue.get()
+            while True:
+                if item is _STOP:
+                    stopping = True
+                else:
+                    assert isinstance(item, _Submission)
+                    batch.append(item)
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+            if batch:
+                try:
+                    self._write(batch)
+                except BaseException as exc:  # never leave a caller waiting
+                    log.exception("job writer: batch of %d failed", len(batch))
+                    for sub in batch:
+                        if not sub.future.done():
+                            sub.future.set_exception(exc)
+
+    def _write(self, batch: list[_Submission]) -> None:
+        accepted: list[tuple[_Submission, Job]] = []
+        refused: list[tuple[_Submission, BaseException]] = []
+        made: list[Path] = []
+        try:
+            with self.store.write_transaction() as db:
+                (queued,) = db.execute(
+                    "SELECT COUNT(*) FROM jobs WHERE state = 'queued'"
+                ).fetchone()
+                now = time.time()
+                for sub in batch:
+                    if queued >= sub.max_queue:
+                        refused.append(
+                            (
+                                sub,
+                                QueueFull(
+                                    f"the job queue is full ({queued} queued, limit "
+                                    f"{sub.max_queue}); retry later"
+                                ),
+                            )
+                        )
+                        continue
+                    files = JobFiles.of(self.jobs_dir, sub.job_id)
+                    try:
+                        files.dir.mkdir(parents=True, exist_ok=False)
+                    except OSError as exc:
+                        refused.append((sub, exc))
+                        continue
+                    made.append(files.dir)
+                    try:
+                        _write_first_event(files.events, sub.kind, now)
+                        params = json.dumps(sub.params)
+                        job = _queued_job(sub, json.loads(params), now)
+                        db.execute(
+                            "INSERT INTO jobs (id, kind, state, params, created_at) "
+                            "VALUES (?, ?, ?, ?, ?)",
+                            (sub.job_id, sub.kind, "queued", params, now),
+                        )
+                    except (OSError, sqlite3.Error, TypeError, ValueError) as exc:
+                        shutil.rmtree(files.dir, ignore_errors=True)
+                        made.remove(files.dir)
+                        refused.append((sub, exc))
+                        continue
+                    queued += 1
+                    accepted.append((sub, job))
+        except BaseException as exc:
+            # The commit (or the count) failed: nothing of the batch is accepted.
+            for path in made:
+                shutil.rmtree(path, ignore_errors=True)
+            for sub in batch:
+                self._cleanup(sub)
+                sub.future.set_exception(exc)
+            return
+        self.batches += 1
+        self.batched_jobs += len(accepted)
+        for sub, error in refused:
+            self._cleanup(sub)
+            sub.future.set_exception(error)
+        for sub, job in accepted:
+            sub.future.set_result(job)
+        if accepted:
+            try:
+                self.on_accepted()
+            except Exception:
+                log.exception("job writer: could not wake the dispatcher")
+
+    @staticmethod
+    def _cleanup(sub: _Submission) -> None:
+        if sub.cleanup is not None:
+            shutil.rmtree(sub.cleanup, ignore_errors=True)
+
+
+def _write_first_event(path: Path, kind: str, t: float) -> None:
+    """The ``queued`` line of a new job's log (the row's commit makes it durable; see the
+    module docstring), written with ``O_EXCL``: the folder is new, so is the log."""
+    line = event_line({"type": "state", "state": "queued", "kind": kind}, t=t)
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        os.write(fd, line)
+    finally:
+        os.close(fd)
+
+
+def _queued_job(sub: _Submission, params: dict[str, Any], now: float) -> Job:
+    """The row just inserted, as :meth:`JobStore.get` would read it back."""
+    return Job(
+        id=sub.job_id,
+        kind=sub.kind,
+        state="queued",
+        params=params,
+        created_at=now,
+        started_at=None,
+        finished_at=None,
+        attempts=0,
+        cancel_requested=False,
+        error=None,
+        summary=None,
+    )
