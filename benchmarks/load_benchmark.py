@@ -9,8 +9,11 @@ Reported: submit latency p50/p99 (accepted submissions, ms, as the client sees i
 the server's ``Server-Timing`` says it spent), SSE lag p50/p99/max (ms,
 receive time minus the event's write time ``t``, only for events written after the
 client connected, so replays do not count), completion counts per final state, 429
-count, other errors, wall time, and the load averages at the start and end (the machine
-may be shared: read latencies beside them). The last line of output is the JSON summary.
+count, other errors, wall time, the CPU seconds the benchmark's own clients, the server
+process and its workers used during the run (the clients share the server's cores: read
+the server time beside what they took), and the load averages at the start and end (the
+machine may be shared: read latencies beside them). The last line of output is the JSON
+summary.
 
     python benchmarks/load_benchmark.py [--clients 20] [--jobs 200] [--workers 2]
 """
@@ -21,6 +24,7 @@ import argparse
 import asyncio
 import json
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -36,6 +40,29 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from anatomap.service.testing import TINY_CONFIG, Server, seed_store
 
 QUICK = {**TINY_CONFIG, "stop": {"max_iterations": 3}}
+
+
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def session_cpu_s(session: int) -> dict[str, float]:
+    """CPU seconds (user + system) of the live processes in ``session`` (the server's
+    session: the server itself and its pool workers), read from ``/proc``."""
+    out = {"server": 0.0, "workers": 0.0}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        # after "pid (comm) ": state ppid pgrp session ... utime(12) stime(13)
+        if int(fields[3]) != session:
+            continue
+        cpu = (int(fields[11]) + int(fields[12])) / _TICK
+        out["server" if int(entry.name) == session else "workers"] += cpu
+    return out
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -139,7 +166,12 @@ def main() -> int:
             data, ANATOMAP_WORKERS=str(args.workers), ANATOMAP_MAX_QUEUE=str(args.max_queue)
         ).start()
         try:
+            assert server.proc is not None
+            cpu_before = session_cpu_s(server.proc.pid)
+            client_before = resource.getrusage(resource.RUSAGE_SELF)
             stats, wall = asyncio.run(run(server.url, scenario, args.clients, args.jobs))
+            client_after = resource.getrusage(resource.RUSAGE_SELF)
+            cpu_after = session_cpu_s(server.proc.pid)
             with server.client() as c:
                 states = Counter(
                     j["state"] for j in c.get("/jobs", params={"limit": 1000}).json()["jobs"]
@@ -167,6 +199,16 @@ def main() -> int:
         "other_errors": len(stats.errors),
         "error_samples": stats.errors[:5],
         "wall_s": round(wall, 2),
+        # CPU seconds during the run; on 2 cores at most 2 × wall_s exist in all.
+        "cpu_s_clients": round(
+            client_after.ru_utime
+            + client_after.ru_stime
+            - client_before.ru_utime
+            - client_before.ru_stime,
+            2,
+        ),
+        "cpu_s_server": round(cpu_after["server"] - cpu_before["server"], 2),
+        "cpu_s_workers": round(cpu_after["workers"] - cpu_before["workers"], 2),
         "jobs_per_s": round(len(stats.submit_ms) / wall, 2),
         # 1/5/15-minute load averages at the start and at the end of the run.
         "load_average_start": [round(x, 2) for x in load_start],
