@@ -21,7 +21,7 @@ from typing import Any
 
 from anatomap.planner.errors import AnatomapError
 
-__all__ = ["Job", "JobStore", "QueueFull"]
+__all__ = ["Job", "JobStore", "QueueFull", "queue_full"]
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -43,6 +43,10 @@ CREATE INDEX IF NOT EXISTS jobs_state ON jobs (state, created_at);
 
 class QueueFull(AnatomapError):
     """The queue already holds the configured maximum of jobs (HTTP 429)."""
+
+
+def queue_full(queued: int, limit: int) -> QueueFull:
+    return QueueFull(f"the job queue is full ({queued} queued, limit {limit}); retry later")
 
 
 @dataclass(frozen=True)
@@ -76,18 +80,6 @@ class Job:
         )
 
 
-@dataclass
-class _Insert:
-    """One caller's row in a group commit."""
-
-    job_id: str
-    kind: str
-    params: str
-    max_queue: int
-    done: bool = False
-    error: Exception | None = None
-
-
 class JobStore:
     """Jobs in the SQLite file ``path``; safe to use from many threads and processes."""
 
@@ -98,9 +90,6 @@ class JobStore:
         # by sleeping (up to 100 ms a try), which under load costs far more than a lock.
         self._write_lock = threading.Lock()
         self._local = threading.local()
-        self._group = threading.Condition()
-        self._pending: list[_Insert] = []
-        self._leader = False
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
             db.executescript(_SCHEMA)
@@ -139,63 +128,33 @@ class JobStore:
         return uuid.uuid4().hex
 
     def create(self, job_id: str, kind: str, params: dict[str, Any], *, max_queue: int) -> Job:
-        """Insert a queued job, refusing with :class:`QueueFull` past ``max_queue``.
-
-        Group commit: concurrent callers' inserts share one transaction (and one fsync);
-        each returns only after the commit that holds its row.
-        """
-        request = _Insert(job_id, kind, json.dumps(params), max_queue)
-        with self._group:
-            self._pending.append(request)
-            while not request.done:
-                if self._leader:
-                    self._group.wait()
-                    continue
-                self._leader = True
-                batch, self._pending = self._pending, []
-                self._group.release()
-                try:
-                    self._insert_batch(batch)
-                finally:
-                    self._group.acquire()
-                    self._leader = False
-                    self._group.notify_all()
-        if request.error is not None:
-            raise request.error
+        """Insert one queued job in its own commit, refusing with :class:`QueueFull` past
+        ``max_queue``. The server accepts jobs through
+        :class:`~anatomap.service.jobwriter.JobWriter`, which batches them; this is the
+        one-off form (tools, tests)."""
+        with self._transaction() as db:
+            (queued,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetchone()
+            if queued >= max_queue:
+                raise queue_full(queued, max_queue)
+            db.execute(
+                "INSERT INTO jobs (id, kind, state, params, created_at) VALUES (?, ?, ?, ?, ?)",
+                (job_id, kind, "queued", json.dumps(params), time.time()),
+            )
         job = self.get(job_id)
         assert job is not None
         return job
-
-    def _insert_batch(self, batch: list[_Insert]) -> None:
-        try:
-            with self._transaction() as db:
-                (queued,) = db.execute(
-                    "SELECT COUNT(*) FROM jobs WHERE state = 'queued'"
-                ).fetchone()
-                now = time.time()
-                for r in batch:
-                    if queued >= r.max_queue:
-                        r.error = QueueFull(
-                            f"the job queue is full ({queued} queued, limit {r.max_queue}); "
-                            "retry later"
-                        )
-                        continue
-                    db.execute(
-                        "INSERT INTO jobs (id, kind, state, params, created_at) "
-                        "VALUES (?, ?, ?, ?, ?)",
-                        (r.job_id, r.kind, "queued", r.params, now),
-                    )
-                    queued += 1
-        except Exception as exc:
-            for r in batch:
-                r.error = r.error or exc
-        for r in batch:
-            r.done = True
 
     def get(self, job_id: str) -> Job | None:
         with self._connect() as db:
             row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
         return Job.from_row(row) if row else None
+
+    def state_of(self, job_id: str) -> tuple[str, str | None] | None:
+        """The job's ``(state, error)`` alone (no params to decode): what a live tail
+        checks every few seconds; None if there is no such job."""
+        with self._connect() as db:
+            row = db.execute("SELECT state, error FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return (row["state"], row["error"]) if row else None
 
     def list(self, *, state: str | None = None, limit: int = 100, offset: int = 0) -> list[Job]:
         query = "SELECT * FROM jobs"

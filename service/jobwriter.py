@@ -43,15 +43,16 @@ from typing import Any
 
 from anatomap.service.eventlog import event_line
 from anatomap.service.jobfiles import JobFiles
-from anatomap.service.jobstore import Job, JobStore, QueueFull
+from anatomap.service.jobstore import Job, JobStore, QueueFull, queue_full
 
 __all__ = ["JobWriter", "WriterStopped"]
 
 log = logging.getLogger("anatomap.service")
 
 
-class WriterStopped(RuntimeError):
-    """The server is shutting down; no job is accepted any more."""
+class WriterStopped(QueueFull):
+    """The server is shutting down and accepts no more jobs: answered like a full queue
+    (429, retry later), since the retry reaches the restarted server."""
 
 
 @dataclass
@@ -135,9 +136,9 @@ class JobWriter:
         cleanup: Path | None = None,
     ) -> Job:
         future = self.submit_nowait(job_id, kind, params, max_queue=max_queue, cleanup=cleanup)
-        # Not cancelled with the request: a client that leaves after handing a job over
-        # may still have it accepted (as if the 202 were lost on the way back).
-        return await asyncio.shield(asyncio.wrap_future(future))
+        # A request cancelled before its batch starts is dropped unwritten; once the batch
+        # has it, it is written whatever happens to the request (a lost 202).
+        return await asyncio.wrap_future(future)
 
     # ------------------------------------------------------------------ the thread
 
@@ -151,7 +152,10 @@ class JobWriter:
                     stopping = True
                 else:
                     assert isinstance(item, _Submission)
-                    batch.append(item)
+                    if item.future.set_running_or_notify_cancel():
+                        batch.append(item)
+                    else:  # its request was cancelled while it waited
+                        self._cleanup(item)
                 try:
                     item = self._queue.get_nowait()
                 except queue.Empty:
@@ -177,15 +181,7 @@ class JobWriter:
                 now = time.time()
                 for sub in batch:
                     if queued >= sub.max_queue:
-                        refused.append(
-                            (
-                                sub,
-                                QueueFull(
-                                    f"the job queue is full ({queued} queued, limit "
-                                    f"{sub.max_queue}); retry later"
-                                ),
-                            )
-                        )
+                        refused.append((sub, queue_full(queued, sub.max_queue)))
                         continue
                     files = JobFiles.of(self.jobs_dir, sub.job_id)
                     try:

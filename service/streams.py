@@ -88,16 +88,17 @@ async def sse_events(
         if idle_s >= _DB_CHECK_EVERY_S:
             idle_s = 0.0
             disconnect_at = 0.0
-            job = await asyncio.to_thread(store.get, job_id)
-            if job is not None and job.state in TERMINAL_STATES:
+            row = await asyncio.to_thread(store.state_of, job_id)
+            if row is not None and row[0] in TERMINAL_STATES:
                 # The database is final but the log lacks the terminal line (a crash
                 # between the two writes): read once more, then say so ourselves.
                 for event_id, event in tail.poll():
                     yield _frame(event_id, event)
                 if not tail.finished:
-                    data: dict[str, Any] = {"type": "state", "state": job.state}
-                    if job.error:
-                        data["error"] = job.error
+                    state, error = row
+                    data: dict[str, Any] = {"type": "state", "state": state}
+                    if error:
+                        data["error"] = error
                     yield _frame(None, data)
                 return
         await asyncio.sleep(poll_s)

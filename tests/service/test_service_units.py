@@ -64,7 +64,7 @@ def test_settings_from_environment(monkeypatch, tmp_path) -> None:
     assert s.database == tmp_path / "jobs.sqlite3" and s.scenario_store == tmp_path / "scenarios"
 
 
-def test_concurrent_creates_share_commits_and_respect_the_limit(tmp_path) -> None:
+def test_concurrent_creates_respect_the_limit(tmp_path) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
     store = JobStore(tmp_path / "jobs.sqlite3")

@@ -1,0 +1,267 @@
+"""The job writer (anatomap.service.jobwriter): batches, the exact queue limit, nothing
+half-written, recovery of a lost first event line; and kill -9 during a burst of
+submissions against a real server."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from anatomap.service.dispatcher import recover
+from anatomap.service.eventlog import read_events
+from anatomap.service.jobfiles import JobFiles
+from anatomap.service.jobstore import JobStore, QueueFull
+from anatomap.service.jobwriter import JobWriter, WriterStopped
+from anatomap.service.settings import Settings
+from anatomap.service.testing import TINY_CONFIG, Server, wait_state
+
+
+def _writer(tmp_path: Path) -> tuple[JobWriter, JobStore, Path, list[int]]:
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    jobs_dir = tmp_path / "jobs"
+    wakes: list[int] = []
+    return JobWriter(store, jobs_dir, lambda: wakes.append(1)), store, jobs_dir, wakes
+
+
+def test_waiting_submissions_share_one_commit_and_the_limit_is_exact(tmp_path) -> None:
+    writer, store, jobs_dir, wakes = _writer(tmp_path)
+    ids = [store.new_id() for _ in range(12)]
+    uploads = [tmp_path / "uploads" / i for i in ids]
+    for u in uploads:
+        u.mkdir(parents=True)
+    # Handed over before the thread runs: one batch holds them all.
+    futures = [
+        writer.submit_nowait(i, "sense", {"n": k}, max_queue=8, cleanup=u)
+        for k, (i, u) in enumerate(zip(ids, uploads, strict=True))
+    ]
+    writer.start()
+    try:
+        outcomes = [f.exception(timeout=30) or f.result() for f in futures]
+    finally:
+        writer.stop()
+    accepted = [o for o in outcomes if not isinstance(o, BaseException)]
+    refused = [o for o in outcomes if isinstance(o, BaseException)]
+    assert len(accepted) == 8 and all(isinstance(r, QueueFull) for r in refused)
+    assert "8 queued, limit 8" in str(refused[0])
+    assert writer.batches == 1 and writer.batched_jobs == 8 and wakes == [1]
+    assert store.count("queued") == 8
+    # first come, first served; the returned job is the stored row
+    assert [j.id for j in accepted] == ids[:8]
+    for job in accepted:
+        stored = store.get(job.id)
+        assert stored == job
+        files = JobFiles.of(jobs_dir, job.id)
+        [(_, event)] = list(read_events(files.events))
+        assert event["state"] == "queued" and event["kind"] == "sense"
+        assert event["t"] == pytest.approx(job.created_at)
+    # a refused job wrote nothing, and its upload is gone
+    assert sorted(p.name for p in jobs_dir.iterdir()) == sorted(ids[:8])
+    assert [u.exists() for u in uploads] == [True] * 8 + [False] * 4
+
+
+def test_concurrent_submitters_never_exceed_the_limit(tmp_path) -> None:
+    writer, store, jobs_dir, _ = _writer(tmp_path)
+    writer.start()
+
+    def submit(i: int) -> bool:
+        try:
+            writer.submit_nowait(store.new_id(), "sense", {"i": i}, max_queue=25).result(30)
+        except QueueFull:
+            return False
+        return True
+
+    try:
+        with ThreadPoolExecutor(16) as pool:
+            accepted = list(pool.map(submit, range(80)))
+    finally:
+        writer.stop()
+    assert sum(accepted) == 25 == store.count("queued") == len(list(jobs_dir.iterdir()))
+    assert writer.batches < 80  # submissions that waited shared a commit
+
+
+def test_a_bad_submission_is_refused_alone_and_leaves_nothing(tmp_path) -> None:
+    writer, store, jobs_dir, _ = _writer(tmp_path)
+    good, bad = store.new_id(), store.new_id()
+    f_bad = writer.submit_nowait(bad, "sense", {"x": object()}, max_queue=10)  # not JSON
+    f_good = writer.submit_nowait(good, "sense", {"x": 1}, max_queue=10)
+    writer.start()
+    try:
+        assert f_good.result(30).id == good
+        assert isinstance(f_bad.exception(30), TypeError)
+    finally:
+        writer.stop()
+    assert store.get(bad) is None and not (jobs_dir / bad).exists()
+    assert store.get(good) is not None and (jobs_dir / good).is_dir()
+
+
+def test_nothing_is_answered_before_the_commit(tmp_path) -> None:
+    writer, store, _, wakes = _writer(tmp_path)
+    ids = [store.new_id() for _ in range(3)]
+    futures = [writer.submit_nowait(i, "sense", {}, max_queue=10) for i in ids]
+    # Another connection holds the database's write lock for a moment.
+    blocker = sqlite3.connect(store.path, timeout=1, isolation_level=None)
+    blocker.execute("BEGIN IMMEDIATE")
+    writer.start()
+    try:
+        time.sleep(0.3)
+        assert not any(f.done() for f in futures)
+        blocker.execute("ROLLBACK")
+        assert [f.result(30).id for f in futures] == ids
+    finally:
+        writer.stop()
+        blocker.close()
+    assert wakes == [1] and store.count("queued") == 3
+
+
+def test_commit_error_fails_the_whole_batch_with_nothing_left(tmp_path) -> None:
+    writer, store, jobs_dir, wakes = _writer(tmp_path)
+    ids = [store.new_id() for _ in range(3)]
+    futures = [writer.submit_nowait(i, "sense", {}, max_queue=10) for i in ids]
+
+    def failing_commit():  # type: ignore[no-untyped-def]
+        from contextlib import contextmanager
+
+        @contextmanager
+        def cm():  # type: ignore[no-untyped-def]
+            with original() as db:
+                yield db
+                raise sqlite3.OperationalError("disk I/O error")  # the commit failed
+
+        return cm()
+
+    original = store.write_transaction
+    store.write_transaction = failing_commit  # type: ignore[method-assign]
+    writer.start()
+    try:
+        errors = [f.exception(30) for f in futures]
+    finally:
+        writer.stop()
+    assert all(isinstance(e, sqlite3.OperationalError) for e in errors)
+    assert store.count("queued") == 0 and wakes == []
+    assert not jobs_dir.exists() or not any(jobs_dir.iterdir())
+
+
+def test_a_submission_cancelled_while_waiting_is_not_written(tmp_path) -> None:
+    writer, store, jobs_dir, _ = _writer(tmp_path)
+    upload = tmp_path / "upload"
+    upload.mkdir()
+    dropped, kept = store.new_id(), store.new_id()
+    future = writer.submit_nowait(dropped, "sense", {}, max_queue=10, cleanup=upload)
+    assert future.cancel()  # the request went away before the batch started
+    done = writer.submit_nowait(kept, "sense", {}, max_queue=10)
+    writer.start()
+    try:
+        assert done.result(30).id == kept
+    finally:
+        writer.stop()
+    assert store.get(dropped) is None and not (jobs_dir / dropped).exists()
+    assert not upload.exists()
+
+
+def test_stop_finishes_what_was_handed_over_then_refuses(tmp_path) -> None:
+    writer, store, _, _ = _writer(tmp_path)
+    writer.start()
+    futures = [writer.submit_nowait(store.new_id(), "sense", {}, max_queue=50) for _ in range(5)]
+    writer.stop()
+    assert all(f.done() and f.exception() is None for f in futures)
+    with pytest.raises(WriterStopped, match="shutting down"):
+        writer.submit_nowait(store.new_id(), "sense", {}, max_queue=50)
+    assert isinstance(WriterStopped("x"), QueueFull)  # a 429: retry later
+
+
+def test_async_submit_from_the_event_loop(tmp_path) -> None:
+    writer, store, _, _ = _writer(tmp_path)
+    writer.start()
+
+    async def main() -> list[str]:
+        jobs = await asyncio.gather(
+            *(writer.submit(store.new_id(), "sense", {"i": i}, max_queue=50) for i in range(20))
+        )
+        return [j.id for j in jobs]
+
+    try:
+        ids = asyncio.run(main())
+    finally:
+        writer.stop()
+    assert len(set(ids)) == 20 and store.count("queued") == 20
+    assert threading.active_count() >= 1
+
+
+def test_recovery_rewrites_a_queued_jobs_lost_first_line(tmp_path) -> None:
+    settings = Settings(data_dir=tmp_path)
+    settings.ensure_dirs()
+    store = JobStore(settings.database)
+    writer = JobWriter(store, settings.jobs_dir, lambda: None)
+    writer.start()
+    try:
+        lost_line, lost_dir, torn = (
+            writer.submit_nowait(store.new_id(), "sense", {}, max_queue=9).result(30).id
+            for _ in range(3)
+        )
+    finally:
+        writer.stop()
+    # what a power cut may leave of files that were written but not fsync'd
+    JobFiles.of(settings.jobs_dir, lost_line).events.write_bytes(b"")
+    import shutil
+
+    shutil.rmtree(JobFiles.of(settings.jobs_dir, lost_dir).dir)
+    JobFiles.of(settings.jobs_dir, torn).events.write_bytes(b'{"t":1,"type":"sta')
+    recover(settings, store)
+    for job_id in (lost_line, lost_dir, torn):
+        [(_, event)] = list(read_events(JobFiles.of(settings.jobs_dir, job_id).events))
+        assert event["state"] == "queued" and event["kind"] == "sense"
+        assert store.get(job_id).state == "queued"  # type: ignore[union-attr]
+
+
+def test_kill9_during_a_burst_of_submissions_loses_no_accepted_job(make_server) -> None:
+    """Every 202 survives a kill -9 that lands while submissions are being written; a
+    submission that got no answer either exists whole or not at all (no orphan folder)."""
+    server: Server = make_server("burst", ANATOMAP_WORKERS="1", ANATOMAP_MAX_QUEUE="1000")
+    body = {"scenario_id": "tiny-0-0", "method": "ours", **TINY_CONFIG}
+    body["stop"] = {"max_iterations": 2}
+    accepted: list[str] = []
+    stop = threading.Event()
+
+    def client(k: int) -> None:
+        with httpx.Client(base_url=server.url, timeout=10) as c:
+            for i in range(1000):
+                if stop.is_set():
+                    return
+                try:
+                    r = c.post("/jobs", json={**body, "seed": k * 10_000 + i})
+                except httpx.HTTPError:
+                    return  # the server died under this request: no answer
+                if r.status_code == 202:
+                    accepted.append(r.json()["id"])
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    deadline = time.monotonic() + 20
+    while len(accepted) < 40 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    server.kill9()  # submissions still in flight
+    stop.set()
+    for t in threads:
+        t.join(15)
+    assert len(accepted) >= 40
+    server.start()
+    with server.client() as c:
+        jobs = {j["id"]: j for j in c.get("/jobs", params={"limit": 1000}).json()["jobs"]}
+        assert set(accepted) <= set(jobs), "a job answered with 202 was lost"
+        # every folder has its row and every queued row its first event line
+        folders = {p.name for p in (server.data_dir / "jobs").iterdir()}
+        assert folders == set(jobs)
+        for job_id in list(jobs)[:5]:
+            events = list(read_events(JobFiles.of(server.data_dir / "jobs", job_id).events))
+            assert events and events[0][1]["state"] == "queued"
+        last = accepted[-1]
+        assert c.delete(f"/jobs/{last}").status_code in (200, 202, 409)
+        assert wait_state(c, last, {"cancelled", "succeeded", "failed"}, timeout_s=60)
