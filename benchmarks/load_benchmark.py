@@ -16,6 +16,11 @@ machine may be shared: read latencies beside them). The last line of output is t
 summary.
 
     python benchmarks/load_benchmark.py [--clients 20] [--jobs 200] [--workers 2]
+
+``--client-nice N`` lowers the priority of the clients (this process, after the server
+has started at the default priority): an experiment that shows how much the clients,
+which here share the server's two cores, cost its times. The figures in the README are
+measured without it.
 """
 
 from __future__ import annotations
@@ -157,6 +162,7 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=200)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--max-queue", type=int, default=64)
+    parser.add_argument("--client-nice", type=int, default=0)
     args = parser.parse_args()
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="anatomap-load-") as tmp:
@@ -165,6 +171,8 @@ def main() -> int:
         server = Server(
             data, ANATOMAP_WORKERS=str(args.workers), ANATOMAP_MAX_QUEUE=str(args.max_queue)
         ).start()
+        if args.client_nice:
+            os.nice(args.client_nice)  # the server and its workers keep their priority
         try:
             assert server.proc is not None
             cpu_before = session_cpu_s(server.proc.pid)
@@ -184,6 +192,7 @@ def main() -> int:
         "jobs": args.jobs,
         "workers": args.workers,
         "max_queue": args.max_queue,
+        "client_nice": args.client_nice,
         "accepted": len(stats.submit_ms),
         "submit_ms_p50": pct(stats.submit_ms, 50),
         "submit_ms_p99": pct(stats.submit_ms, 99),
