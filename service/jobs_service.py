@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ from anatomap.planner.budget import ScenarioSize, WorkLimitExceeded, check_work
 from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
 from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import read_manifest, scenario_dir
+from anatomap.planner.scenario.model import MANIFEST
 from anatomap.service.errors import JobConflict, JobNotFound
 from anatomap.service.eventlog import append_event
 from anatomap.service.jobfiles import JobFiles
@@ -24,11 +26,38 @@ __all__ = ["cancel", "enqueue", "get_job", "manifest_of", "public_job", "sense_p
 _INTERNAL_PARAMS = frozenset({"upload_dir", "volume_name", "segmentation_name", "plausibility"})
 
 
+# scenario dir -> (the manifest file's identity, its content); see manifest_of.
+_MANIFESTS: dict[Path, tuple[tuple[int, int, int], dict[str, Any]]] = {}
+_MANIFESTS_MAX = 1024
+
+
 def manifest_of(settings: Settings, scenario_id: str) -> dict[str, Any]:
-    """The stored scenario's manifest; errors name the id, never a server path."""
+    """The stored scenario's manifest (do not modify it); errors name the id, never a
+    server path.
+
+    Cached per scenario while its ``scenario.json`` keeps its inode, size and mtime: a
+    job submission, which runs on the event loop, then costs one ``stat`` instead of an
+    open, a read and a JSON parse. The store replaces a scenario by renaming a new
+    directory into place, so a replaced or deleted scenario is never served stale.
+    """
     store = settings.scenario_store
     try:
-        return read_manifest(scenario_dir(store, scenario_id))
+        directory = scenario_dir(store, scenario_id)
+        try:
+            st = os.stat(directory / MANIFEST)
+        except OSError:
+            _MANIFESTS.pop(directory, None)
+        else:
+            key = (st.st_ino, st.st_size, st.st_mtime_ns)
+            cached = _MANIFESTS.get(directory)
+            if cached is not None and cached[0] == key:
+                return cached[1]
+            manifest = read_manifest(directory)
+            if len(_MANIFESTS) >= _MANIFESTS_MAX:
+                _MANIFESTS.clear()
+            _MANIFESTS[directory] = (key, manifest)
+            return manifest
+        return read_manifest(directory)
     except ScenarioNotFound:
         raise ScenarioNotFound(f"no scenario {scenario_id!r} in the store") from None
     except ScenarioError as exc:

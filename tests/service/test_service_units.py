@@ -103,3 +103,25 @@ def test_recovery_removes_orphans_and_requeues(tmp_path) -> None:
     assert counts["requeued"] == 1 and store.get(running).state == "queued"
     assert not orphan.exists() and not any(settings.uploads_dir.iterdir())
     assert (settings.jobs_dir / running).is_dir()
+
+
+def test_manifest_cache_follows_the_file(tmp_path) -> None:
+    import json
+    import shutil
+
+    from anatomap.planner.errors import ScenarioNotFound
+    from anatomap.planner.storage import atomic_write_json
+    from anatomap.service.jobs_service import manifest_of
+    from anatomap.service.testing import seed_store
+
+    (sid,) = seed_store(tmp_path)
+    settings = Settings(data_dir=tmp_path)
+    first = manifest_of(settings, sid)
+    assert manifest_of(settings, sid) is first  # cached: one stat, no read
+    path = settings.scenario_store / sid / "scenario.json"
+    changed = {**json.loads(path.read_text()), "meta": {"note": "replaced"}}
+    atomic_write_json(path, changed)  # a new file (inode), as the store writes one
+    assert manifest_of(settings, sid)["meta"] == {"note": "replaced"}
+    shutil.rmtree(settings.scenario_store / sid)
+    with pytest.raises(ScenarioNotFound, match=sid):
+        manifest_of(settings, sid)
