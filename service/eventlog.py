@@ -5,6 +5,11 @@ SSE endpoint tails it. An event's id is its line number (0-based), so writers ne
 coordinate: ``O_APPEND`` writes of one line are atomic on a local filesystem. A line is
 only an event once its ``\\n`` is on disk; a torn last line (a crash mid-write) is
 ignored by readers and cut off by :func:`repair`.
+
+One line is not fsync'd on its own: a new job's first ``queued`` line, written by
+:mod:`anatomap.service.jobwriter` just before the database commit that accepts the job
+(that row is the acceptance record; recovery writes the line again if a power cut
+lost it).
 """
 
 from __future__ import annotations
