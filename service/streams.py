@@ -21,6 +21,7 @@ __all__ = ["last_event_after", "mcap_tail", "sse_events", "sse_frame"]
 _DB_CHECK_EVERY_S = 2.0
 _KEEPALIVE_S = 15.0
 _DISCONNECT_CHECK_S = 1.0
+_DB_CONFIRM_S = 5.0
 
 
 _EVENT_ID = re.compile(r"[0-9]{1,18}")
@@ -69,6 +70,7 @@ async def sse_events(
         for event_id, event in events:
             yield _frame(event_id, event)
         if tail.finished:
+            await _database_final(store, job_id, poll_s)
             return
         if events:
             idle_s = quiet_s = disconnect_at = 0.0
@@ -102,6 +104,20 @@ async def sse_events(
                     yield _frame(None, data)
                 return
         await asyncio.sleep(poll_s)
+
+
+async def _database_final(store: JobStore, job_id: str, poll_s: float) -> None:
+    """Wait (a few seconds at most) until the database records the final state the log
+    already has: the dispatcher appends the terminal event before it commits the state,
+    and a client that reads the job when its stream ends must see it final."""
+    deadline = asyncio.get_running_loop().time() + _DB_CONFIRM_S
+    while True:
+        row = await asyncio.to_thread(store.state_of, job_id)
+        if row is None or row[0] in TERMINAL_STATES:
+            return
+        if asyncio.get_running_loop().time() >= deadline:
+            return  # e.g. the server is stopping: recovery will record it
+        await asyncio.sleep(min(poll_s, 0.02))
 
 
 def _readable(path: Path) -> int | None:
