@@ -10,8 +10,11 @@ built in :func:`anatomap.service.app.create_app`, never at import time.
 How a job travels
 -----------------
 1. ``POST /jobs`` validates the request against the scenario and the server's limits
-   (404 / 422 / 429), appends ``queued`` to ``<data>/jobs/<id>/events.jsonl`` (fsync'd)
-   and commits the row to SQLite (WAL, ``synchronous=FULL``); only then the 202.
+   (404 / 422) on the event loop and hands it to the job writer
+   (:mod:`anatomap.service.jobwriter`, one thread), which for every submission waiting
+   checks the queue limit (429), writes ``queued`` to ``<data>/jobs/<id>/events.jsonl``
+   and inserts the row, all in one SQLite commit (WAL, ``synchronous=FULL``); only then
+   the 202.
 2. The dispatcher (one asyncio task) claims queued jobs, at most ``workers`` at a time,
    appends ``running`` and submits :func:`anatomap.service.worker.run_job` to a process pool
    (spawned workers that die with the server) or to a Dask cluster
