@@ -121,10 +121,13 @@ def test_a_killed_worker_process_is_replaced_and_the_job_rerun(make_server) -> N
         for _ in follow_until_iteration(c, job_id):
             break
         assert server.proc is not None
+        killed = False
         for pid in _children(server.proc.pid):
             with open(f"/proc/{pid}/cmdline", "rb") as f:
-                if b"spawn_main" in f.read():  # a pool worker, not the resource tracker
+                if b"anatomap.service.workerproc" in f.read():  # a pool worker
                     os.kill(pid, 9)
+                    killed = True
+        assert killed, "found no pool worker to kill"
         final = wait_state(c, job_id, {"succeeded", "failed"}, timeout_s=120)
         assert final["state"] == "succeeded" and final["attempts"] == 2, final
         states = [e["data"]["state"] for e in follow(c, job_id) if e["event"] == "state"]
