@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from anatomap.service.testing import TINY_CONFIG, Server, seed_store, submit
+from anatomap.service.testing import TINY_CONFIG, Server, seed_store, submit, wait_state
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +73,11 @@ def test_ids_and_limits(server) -> None:
             "map": {"hinges": [9, 9, 6], "lattice_mm": 4.0, "evidence": "per-look"},
         }
         first = submit(c, "tiny-0-0", **long).json()["id"]
+        # Running, so out of the queue's count (a submission is fast enough to arrive
+        # before the dispatcher has claimed it, and the limit is exact).
+        wait_state(c, first, {"running"}, timeout_s=30)
         codes = [submit(c, "tiny-0-0", **long).status_code for _ in range(4)]
-        assert codes.count(202) >= 2 and 429 in codes, codes
+        assert codes == [202, 202, 429, 429], codes
         refused = submit(c, "tiny-0-0")
         assert refused.status_code == 429 and refused.headers["Retry-After"]
 
