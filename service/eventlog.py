@@ -5,6 +5,11 @@ SSE endpoint tails it. An event's id is its line number (0-based), so writers ne
 coordinate: ``O_APPEND`` writes of one line are atomic on a local filesystem. A line is
 only an event once its ``\\n`` is on disk; a torn last line (a crash mid-write) is
 ignored by readers and cut off by :func:`repair`.
+
+One line is not fsync'd on its own: a new job's first ``queued`` line, written by
+:mod:`anatomap.service.jobwriter` just before the database commit that accepts the job
+(that row is the acceptance record; recovery writes the line again if a power cut
+lost it).
 """
 
 from __future__ import annotations
@@ -16,16 +21,29 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EVENTS", "TERMINAL_STATES", "EventTail", "append_event", "read_events", "repair"]
+__all__ = [
+    "EVENTS",
+    "TERMINAL_STATES",
+    "EventTail",
+    "append_event",
+    "event_line",
+    "read_events",
+    "repair",
+]
 
 EVENTS = "events.jsonl"
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
 
 
+def event_line(event: dict[str, Any], *, t: float | None = None) -> bytes:
+    """``event`` plus its wall-clock time ``t`` (now, by default) as one JSON line."""
+    record = {"t": time.time() if t is None else t, **event}
+    return (json.dumps(record, separators=(",", ":"), default=str) + "\n").encode()
+
+
 def append_event(path: Path, event: dict[str, Any]) -> None:
     """Append ``event`` (plus a wall-clock ``t``) as one line and fsync it."""
-    record = {"t": time.time(), **event}
-    line = (json.dumps(record, separators=(",", ":"), default=str) + "\n").encode()
+    line = event_line(event)
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         os.write(fd, line)

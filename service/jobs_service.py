@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
+import os
 from pathlib import Path
 from typing import Any
 
@@ -12,11 +12,12 @@ from anatomap.planner.budget import ScenarioSize, WorkLimitExceeded, check_work
 from anatomap.planner.errors import ConfigError, ScenarioError, ScenarioNotFound
 from anatomap.planner.planning.registry import available_methods
 from anatomap.planner.scenario import read_manifest, scenario_dir
-from anatomap.service.dispatcher import Dispatcher
+from anatomap.planner.scenario.model import MANIFEST
 from anatomap.service.errors import JobConflict, JobNotFound
 from anatomap.service.eventlog import append_event
 from anatomap.service.jobfiles import JobFiles
-from anatomap.service.jobstore import Job, JobStore, QueueFull
+from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.jobwriter import JobWriter
 from anatomap.service.models import JobCreate, JobPublic, Progress
 from anatomap.service.settings import LIMIT_ENV, Settings
 
@@ -25,11 +26,38 @@ __all__ = ["cancel", "enqueue", "get_job", "manifest_of", "public_job", "sense_p
 _INTERNAL_PARAMS = frozenset({"upload_dir", "volume_name", "segmentation_name", "plausibility"})
 
 
+# scenario dir -> (the manifest file's identity, its content); see manifest_of.
+_MANIFESTS: dict[Path, tuple[tuple[int, int, int], dict[str, Any]]] = {}
+_MANIFESTS_MAX = 1024
+
+
 def manifest_of(settings: Settings, scenario_id: str) -> dict[str, Any]:
-    """The stored scenario's manifest; errors name the id, never a server path."""
+    """The stored scenario's manifest (do not modify it); errors name the id, never a
+    server path.
+
+    Cached per scenario while its ``scenario.json`` keeps its inode, size and mtime: a
+    job submission, which runs on the event loop, then costs one ``stat`` instead of an
+    open, a read and a JSON parse. The store replaces a scenario by renaming a new
+    directory into place, so a replaced or deleted scenario is never served stale.
+    """
     store = settings.scenario_store
     try:
-        return read_manifest(scenario_dir(store, scenario_id))
+        directory = scenario_dir(store, scenario_id)
+        try:
+            st = os.stat(directory / MANIFEST)
+        except OSError:
+            _MANIFESTS.pop(directory, None)
+        else:
+            key = (st.st_ino, st.st_size, st.st_mtime_ns)
+            cached = _MANIFESTS.get(directory)
+            if cached is not None and cached[0] == key:
+                return cached[1]
+            manifest = read_manifest(directory)
+            if len(_MANIFESTS) >= _MANIFESTS_MAX:
+                _MANIFESTS.clear()
+            _MANIFESTS[directory] = (key, manifest)
+            return manifest
+        return read_manifest(directory)
     except ScenarioNotFound:
         raise ScenarioNotFound(f"no scenario {scenario_id!r} in the store") from None
     except ScenarioError as exc:
@@ -83,39 +111,23 @@ def sense_params(settings: Settings, body: JobCreate) -> dict[str, Any]:
     }
 
 
-def enqueue(
+async def enqueue(
     settings: Settings,
-    store: JobStore,
-    dispatcher: Dispatcher,
+    writer: JobWriter,
     job_id: str,
     kind: str,
     params: dict[str, Any],
     *,
     cleanup: Path | None = None,
 ) -> Job:
-    """Make the job durable (event log, then database row), then wake the dispatcher.
+    """Make the job durable and wake the dispatcher (:class:`~anatomap.service.jobwriter.JobWriter`:
+    one SQLite commit for every submission waiting, its row the acceptance record).
 
-    When this returns, the job survives a crash: that is what the 202 promises.
+    When this returns, the job survives a crash: that is what the 202 promises. A full
+    queue raises :class:`QueueFull` (429) with nothing written; ``cleanup`` (an upload
+    folder) is removed whenever the job is not accepted.
     """
-    queued = store.count("queued")
-    if queued >= settings.max_queue:
-        # A cheap early refusal (no files written and removed again); the insert's
-        # group commit below stays the authority when submissions race.
-        raise QueueFull(
-            f"the job queue is full ({queued} queued, limit {settings.max_queue}); retry later"
-        )
-    files = JobFiles.of(settings.jobs_dir, job_id)
-    files.dir.mkdir(parents=True, exist_ok=False)
-    try:
-        append_event(files.events, {"type": "state", "state": "queued", "kind": kind})
-        job = store.create(job_id, kind, params, max_queue=settings.max_queue)
-    except BaseException:
-        shutil.rmtree(files.dir, ignore_errors=True)
-        if cleanup is not None:
-            shutil.rmtree(cleanup, ignore_errors=True)
-        raise
-    dispatcher.wake()
-    return job
+    return await writer.submit(job_id, kind, params, max_queue=settings.max_queue, cleanup=cleanup)
 
 
 def get_job(store: JobStore, job_id: str) -> Job:
@@ -174,7 +186,9 @@ def _progress(files: JobFiles, attempt: int) -> Progress:
     return Progress()
 
 
-def public_job(settings: Settings, job: Job) -> JobPublic:
+def public_job(settings: Settings, job: Job, *, progress: Progress | None = None) -> JobPublic:
+    """The job as the API shows it; ``progress`` when the caller knows it (a job just
+    accepted has none), else read from the end of its event log."""
     files = JobFiles.of(settings.jobs_dir, job.id)
     base = f"/jobs/{job.id}"
     started, finished = job.started_at, job.finished_at
@@ -198,7 +212,7 @@ def public_job(settings: Settings, job: Job) -> JobPublic:
         attempts=job.attempts,
         cancel_requested=job.cancel_requested,
         error=job.error,
-        progress=_progress(files, job.attempts),
+        progress=_progress(files, job.attempts) if progress is None else progress,
         timings=timings,
         summary=job.summary,
         links=links,
