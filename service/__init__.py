@@ -20,8 +20,10 @@ How a job travels
    (spawned workers that die with the server) or to a Dask cluster
    (``ANATOMAP_SCHEDULER``; the data folder must be shared with the Dask workers).
 3. The worker runs the episode; after each iteration it appends an ``iteration`` event
-   and writes the iteration into the job's MCAP log (chunk closed and fsync'd, readable
-   length published), and polls the ``cancel`` flag and its attempt number.
+   and writes the iteration into the job's MCAP log (chunk closed and flushed, readable
+   length published; neither is fsync'd per iteration — a crashed job's next attempt
+   supersedes them — only the finished log and the terminal state are), and polls the
+   ``cancel`` flag and its attempt number.
 4. The outcome comes back to the dispatcher, which appends the terminal state event and
    then records it in SQLite. ``GET /jobs/{id}/events`` tails the event log (ids are line
    numbers, so ``Last-Event-ID`` resumes and finished jobs replay).

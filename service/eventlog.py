@@ -41,13 +41,19 @@ def event_line(event: dict[str, Any], *, t: float | None = None) -> bytes:
     return (json.dumps(record, separators=(",", ":"), default=str) + "\n").encode()
 
 
-def append_event(path: Path, event: dict[str, Any]) -> None:
-    """Append ``event`` (plus a wall-clock ``t``) as one line and fsync it."""
+def append_event(path: Path, event: dict[str, Any], *, durable: bool = True) -> None:
+    """Append ``event`` (plus a wall-clock ``t``) as one line and fsync it.
+
+    ``durable=False`` skips the fsync: for progress lines (a running job's iterations),
+    which a crash makes moot — the job is re-queued and runs again as a new attempt, and
+    a torn last line is cut by :func:`repair` — so they need not compete for the disk
+    with the commits that accept jobs."""
     line = event_line(event)
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         os.write(fd, line)
-        os.fsync(fd)
+        if durable:
+            os.fsync(fd)
     finally:
         os.close(fd)
 

@@ -24,10 +24,12 @@ topic               schema                       content
 ``/metrics``        ``anatomap.IterationMetrics``  the iteration record (JSON)
 ==================  ===========================  ==========================================
 
-After every iteration the writer closes its chunk, flushes, fsyncs and records the byte
-length of the file in a ``<log>.size`` sidecar: a reader of a running job's log takes exactly that
-many bytes, which always end on a record boundary. :meth:`McapLog.close` writes the
-summary section (chunk and message indexes), so a finished log is a whole indexed file.
+After every iteration the writer closes its chunk, flushes it to the kernel (no fsync:
+a crashed job's next attempt rewrites its log; the finished log is fsync'd on close)
+and records the byte length of the file in a ``<log>.size`` sidecar: a reader of a
+running job's log takes exactly that many bytes, which always end on a record boundary.
+:meth:`McapLog.close` writes the summary section (chunk and message indexes), so a
+finished log is a whole indexed file.
 """
 
 from __future__ import annotations
@@ -246,9 +248,11 @@ class McapLog:
         return cloud.SerializeToString()
 
     def checkpoint(self) -> None:
-        """Close the open chunk, fsync, and publish the readable length."""
+        """Close the open chunk, flush it to the kernel, and publish the readable length
+        (readers on this machine see the flushed bytes; no fsync: a running job's log
+        is rewritten by its next attempt after a crash, so only :meth:`close` syncs)."""
         self._writer.flush()
-        os.fsync(self._stream.fileno())
+        self._stream.flush()
         size = self._stream.tell()
         tmp = self.path.with_name(self.path.name + ".size.tmp")
         tmp.write_text(str(size))

@@ -1,11 +1,13 @@
 """What runs inside a worker process (local pool or Dask worker): one job, start to end.
 
 :func:`run_job` never raises: it returns an outcome ``{"state", "error", "summary"}``
-for the server to record. Progress goes to the job's event log (fsync'd per line) and
-its MCAP log, both on disk, so the server learns of it durably and a restarted server
-replays it. The worker stops at the next iteration when the job's ``cancel`` flag appears
-(→ ``cancelled``; :class:`~anatomap.service.pool.LocalPool` kills a worker that does not
-within the grace) or when its attempt is superseded after a restart (→ ``abandoned``).
+for the server to record. Progress goes to the job's event log and its MCAP log (written
+through to the kernel after every iteration, so the server and its SSE readers see it;
+not fsync'd per iteration: after a crash the job runs again as a new attempt, whose
+lines supersede these). The worker stops at the next iteration when the job's
+``cancel`` flag appears (→ ``cancelled``; :class:`~anatomap.service.pool.LocalPool`
+kills a worker that does not within the grace) or when its attempt is superseded after
+a restart (→ ``abandoned``).
 Unexpected exceptions are logged with their traceback in ``errors.log`` and reported to
 the client as ``internal error <id>`` only; a ``MemoryError`` (the worker's
 ``RLIMIT_AS``) fails the job with the reason.
@@ -166,7 +168,7 @@ def _run_sense(spec: dict[str, Any], files: JobFiles) -> Outcome:
         log.iteration(view)
         record = dataclasses.asdict(view.record)
         event = {"type": "iteration", "attempt": attempt, **_plain(record)}
-        append_event(files.events, event)
+        append_event(files.events, event, durable=False)  # progress: moot after a crash
 
     def should_cancel() -> bool:
         state = should_stop()
