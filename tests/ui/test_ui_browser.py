@@ -84,11 +84,10 @@ def test_job_from_form_grows_live_then_finishes_and_replays(server, browser) -> 
         "return [...document.getElementById('f-method').options].map(o => o.value)"
     )
     assert {"ours", "oracle", "boustrophedon"} <= set(methods)
-    for i, v in enumerate(("9", "9", "6")):
-        _set(browser, f"map.hinges.{i}", v)
-    # Replanning every 3 mm makes many short iterations (a few ms each since issue 10's
-    # speed work); the map stop rule with a residual threshold of 0 never stops early,
-    # so the job runs its 300 iterations: long enough for the page to draw it growing.
+    # Replanning every 3 mm makes many short iterations (about 10 ms each at the default
+    # paper-scale map since issue 10's speed work, with no fsync per iteration); the map
+    # stop rule with a residual threshold of 0 never stops early, so the job runs its
+    # 300 iterations: seconds, long enough for the page to draw it growing.
     _set(browser, "planner.replan_mm", "3")
     _set(browser, "stop.max_iterations", "300")
     _set(browser, "stop.map_residual", "0")
