@@ -1005,10 +1005,10 @@ def pcg_csr(
     maxiter: int,
 ) -> NDArray[np.float64]:
     """Jacobi-preconditioned conjugate gradients for the SPD CSR triple ``a`` from
-    ``x0`` until ``‖b − a x‖ ≤ atol``: the operations of
-    :func:`anatomap.planner.mapping.hilbert_map._pcg` in one compiled loop (its
-    mat-vecs in scipy's order, its dot products by the same BLAS ``ddot``, the
-    element-wise updates rounded as numpy rounds them)."""
+    ``x0`` until ``‖b − a x‖ ≤ atol``: the operations of the map's former Python loop
+    (kept as the reference in ``tests/planner/test_kernels.py``) in one compiled loop —
+    its mat-vecs in scipy's order, its dot products by the same BLAS ``ddot``, the
+    element-wise updates rounded as numpy rounds them."""
     f = np.float64
     return _pcg_csr(
         *_triple(a),

@@ -82,39 +82,6 @@ def _probit(
 _CUBE = ndimage.generate_binary_structure(3, 3)
 
 
-def _pcg(
-    a: sparse.csr_matrix,
-    b: NDArray[np.float64],
-    x: NDArray[np.float64],
-    m_inv: NDArray[np.float64],
-    atol: float,
-    maxiter: int,
-) -> NDArray[np.float64]:
-    """Jacobi-preconditioned conjugate gradients for SPD ``a``, from ``x``, until
-    ``‖b − a x‖ ≤ atol`` (a lean loop: the local blocks are small, so scipy's
-    per-iteration overhead would dominate)."""
-    x = x.copy()
-    r = b - a @ x
-    if float(r @ r) <= atol * atol:
-        return x
-    z = m_inv * r
-    p = z.copy()
-    rz = float(r @ z)
-    for _ in range(maxiter):
-        ap = a @ p
-        alpha = rz / float(p @ ap)
-        x += alpha * p
-        r -= alpha * ap
-        if float(r @ r) <= atol * atol:
-            break
-        z = m_inv * r
-        rz_new = float(r @ z)
-        p *= rz_new / rz
-        p += z
-        rz = rz_new
-    return x
-
-
 def hinge_lattice(
     box_min_mm: NDArray[np.floating], box_max_mm: NDArray[np.floating], shape: tuple[int, ...]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

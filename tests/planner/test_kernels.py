@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from scipy import sparse
 
 from anatomap.planner import kernels as K
@@ -83,6 +84,39 @@ def test_block_and_in_place_add_are_scipys() -> None:
     assert np.array_equal(p.data, before)
 
 
+def _pcg_reference(
+    a: sparse.csr_matrix,
+    b: NDArray[np.float64],
+    x: NDArray[np.float64],
+    m_inv: NDArray[np.float64],
+    atol: float,
+    maxiter: int,
+) -> NDArray[np.float64]:
+    """Jacobi-preconditioned conjugate gradients for SPD ``a``, from ``x``, until
+    ``‖b − a x‖ ≤ atol`` (a lean loop: the local blocks are small, so scipy's
+    per-iteration overhead would dominate)."""
+    x = x.copy()
+    r = b - a @ x
+    if float(r @ r) <= atol * atol:
+        return x
+    z = m_inv * r
+    p = z.copy()
+    rz = float(r @ z)
+    for _ in range(maxiter):
+        ap = a @ p
+        alpha = rz / float(p @ ap)
+        x += alpha * p
+        r -= alpha * ap
+        if float(r @ r) <= atol * atol:
+            break
+        z = m_inv * r
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x
+
+
 def test_pcg_is_the_python_loop_bit_for_bit() -> None:
     rng = np.random.default_rng(7)
     a = _rand(rng, 80, 80, 0.05)
@@ -90,7 +124,7 @@ def test_pcg_is_the_python_loop_bit_for_bit() -> None:
     b = rng.standard_normal(80)
     x0 = rng.standard_normal(80) * 0.1
     m_inv = 1.0 / spd.diagonal()
-    want = hm._pcg(spd, b, x0, m_inv, 1e-6, 500)
+    want = _pcg_reference(spd, b, x0, m_inv, 1e-6, 500)
     got = K.pcg_csr(_triple(spd), b, x0, m_inv, 1e-6, 500)
     assert np.array_equal(got, want)
     assert np.linalg.norm(spd @ got - b) <= 1e-6

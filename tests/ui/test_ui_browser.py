@@ -9,6 +9,9 @@ from pathlib import Path
 import httpx
 from PIL import Image
 
+from anatomap.planner.scenario import save_scenario
+from anatomap.planner.scenario.synthetic import make_synthetic
+from anatomap.service.testing import seed_store
 from anatomap.service.ui.testing import (
     assert_local,
     browser_log,
@@ -72,9 +75,15 @@ def _set(browser, field: str, value: str) -> None:
     box.send_keys(value)
 
 
-def test_job_from_form_grows_live_then_finishes_and_replays(server, browser) -> None:
+def test_job_from_form_grows_live_then_finishes_and_replays(server, browser, tmp_path) -> None:
+    # A paper-scale layout (3600 vertices) beside the tiny one: its iterations take long
+    # enough (~15 ms, and the MCAP log's) for the page to draw the path growing; on the
+    # tiny scenario 300 iterations end in about a second, before the page subscribes.
+    seed_store(tmp_path / "data", 0)
+    paper_scale = make_synthetic(0, seed=7)
+    save_scenario(paper_scale, tmp_path / "data" / "scenarios")
     s = server()
-    browser.get(f"{s.url}/ui/#/jobs?scenario={SCENARIO}")
+    browser.get(f"{s.url}/ui/#/jobs?scenario={paper_scale.id}")
     wait_for(browser, "document.getElementById('f-map.hinges.0')", what="the job form")
     # The form comes from the OpenAPI schema: bounds and defaults on the inputs.
     hinge = browser.find_element("id", "f-map.hinges.0")
@@ -84,10 +93,9 @@ def test_job_from_form_grows_live_then_finishes_and_replays(server, browser) -> 
         "return [...document.getElementById('f-method').options].map(o => o.value)"
     )
     assert {"ours", "oracle", "boustrophedon"} <= set(methods)
-    # Replanning every 3 mm makes many short iterations (about 10 ms each at the default
-    # paper-scale map since issue 10's speed work, with no fsync per iteration); the map
-    # stop rule with a residual threshold of 0 never stops early, so the job runs its
-    # 300 iterations: seconds, long enough for the page to draw it growing.
+    # Replanning every 3 mm makes many short iterations; the map stop rule with a
+    # residual threshold of 0 never stops early, so the job runs its 300 iterations:
+    # seconds on this layout, long enough for the page to draw it growing.
     _set(browser, "planner.replan_mm", "3")
     _set(browser, "stop.max_iterations", "300")
     _set(browser, "stop.map_residual", "0")
