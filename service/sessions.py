@@ -292,9 +292,6 @@ class LiveSession:
         self.plan_s = 0.0
         #: What a request parsed, freed after its answer is sent (:func:`after_observe`).
         self.spent: list[Any] = []
-        #: The reachable tumor points (ids, mm) and a ball holding them (centre, radius
-        #: mm), computed on first use.
-        self._reach: tuple[NDArray[np.int64], NDArray[np.float64], NDArray, float] | None = None
         start_reading = spec.get("start_reading")
         if start_reading is not None or not self.has_truth:
             ids, values = _decode(start_reading)
@@ -339,27 +336,12 @@ class LiveSession:
 
     def _truth_hits_along(self, seg: Segment, n: int) -> list[NDArray[np.int64]]:
         """The reachable tumor points inside the cone of each of the segment's first
-        ``n`` poses (the truth's detections, computed as the simulated sensor does)."""
-        none = np.zeros(0, dtype=np.int64)
+        ``n`` poses (the truth's detections, as the simulated sensor computes them:
+        :meth:`World.tumor_hits`)."""
         if not self.has_truth or not n:
-            return [none] * n
-        tw = self.truth_world
-        if self._reach is None:
-            reach = np.flatnonzero(tw.tumor_reachable)
-            pts = tw.tumor_points_mm[reach]
-            centre = pts.mean(axis=0) if len(pts) else np.zeros(3)
-            radius = float(np.linalg.norm(pts - centre, axis=1).max()) if len(pts) else 0.0
-            self._reach = (reach, pts, centre, radius)
-        reach, pts, centre, radius = self._reach
-        if not len(reach):
-            return [none] * n
-        apexes, axes, _ = seg.poses(tw)
-        # Only poses whose cone can reach the ball holding every reachable tumor point
-        # run the exact test (on all of them, as before); most are far from it.
-        near = np.linalg.norm(apexes[:n] - centre, axis=1) <= radius + tw.cone.slant_mm + 1e-6
-        return [
-            reach[tw.cone.contains(apexes[k], axes[k], pts)] if near[k] else none for k in range(n)
-        ]
+            return [np.zeros(0, dtype=np.int64)] * n
+        apexes, axes, _ = seg.poses(self.truth_world)
+        return self.truth_world.tumor_hits(apexes[:n], axes[:n])
 
     def ep_detected(self) -> NDArray[np.bool_]:
         ep = getattr(self, "ep", None)

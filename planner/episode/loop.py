@@ -172,11 +172,9 @@ class Segment:
         for e, ((u, v), n) in enumerate(
             zip(itertools.pairwise(self.vertices), self.steps, strict=True)
         ):
-            t = np.arange(1, n + 1) / n
-            a, b = world.positions_mm[u], world.positions_mm[v]
-            apexes.append(a + t[:, None] * (b - a))
-            ax = (1 - t)[:, None] * world.normals[u] + t[:, None] * world.normals[v]
-            axes.append(ax / np.linalg.norm(ax, axis=1, keepdims=True))
+            ap, ax = world.edge_pose_geometry(u, v, n)
+            apexes.append(ap)
+            axes.append(ax)
             edge.append(np.full(n, e, dtype=np.int64))
         if not apexes:
             z = np.zeros((0, 3))
@@ -412,7 +410,7 @@ class Episode:
             readings = self.world.read(res, self.sensor_rng, self.config.sensor)
         self.last_looks, self.last_readings = seen, readings
         self._looks_since_update.append((seen, readings))
-        travel = None if self._evidence_mode() == "per-point" else self._look_travel(res, arcs)
+        travel = self._look_travel(res, arcs) if self._evidence_mode() == "per-mm" else None
         ids, labels, weights = self.look_weights(seen, readings, travel)
         self.observed[seen] = True
         self.pending.append((ids, labels, weights))
@@ -821,7 +819,7 @@ class Episode:
             k += len(got)
             # The edge's pose apexes (without the simulated sensor's cone lookups,
             # which a reported edge does not need).
-            apexes = self.world.edge_apexes(u, v, n)
+            apexes, _ = self.world.edge_pose_geometry(u, v, n)
             a, b = self.world.positions_mm[u], self.world.positions_mm[v]
             if len(got) == n:
                 res = _poses_result(got)

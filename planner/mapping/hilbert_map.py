@@ -140,10 +140,10 @@ def _coupling_pattern(
     return indptr, indices
 
 
-def _initial_precision(hmap: HilbertMap, p0: float) -> sparse.csr_matrix:
-    """The prior precision ``p0 · I``. A local coupled map stores it on the coupling
-    pattern (explicit zeros off the diagonal), so each update adds its block in place
-    instead of re-assembling the matrix."""
+def _initial_precision(hmap: HilbertMap, p0: float) -> tuple[sparse.csr_matrix, bool]:
+    """The prior precision ``p0 · I``, and whether it is preallocated: a local coupled
+    map stores it on the coupling pattern (explicit zeros off the diagonal), so each
+    update adds its block in place instead of re-assembling the matrix."""
     m = hmap.n_hinges
     c = hmap.config
     if c.scope == "local" and c.update == "coupled":
@@ -159,8 +159,8 @@ def _initial_precision(hmap: HilbertMap, p0: float) -> sparse.csr_matrix:
             data = np.where(indices == rows, p0, 0.0)
             out = sparse.csr_matrix((data, indices, indptr), shape=(m, m), copy=False)
             out.has_canonical_format = True
-            return out
-    return sparse.identity(m, format="csr") * p0
+            return out, True
+    return sparse.identity(m, format="csr") * p0, False
 
 
 class HilbertMap:
@@ -191,8 +191,10 @@ class HilbertMap:
         m = self.n_hinges
         self.mean = np.zeros(m)
         p0 = 1.0 / self.config.prior_variance
-        self.precision: sparse.csr_matrix = _initial_precision(self, p0)
-        self._where = np.full(m, -1, dtype=np.int64)  # scratch of the in-place update
+        self.precision, in_place = _initial_precision(self, p0)
+        #: Scratch of the in-place update; None when the precision is not on the
+        #: coupling pattern (then each update re-assembles it).
+        self._where = np.full(m, -1, dtype=np.int64) if in_place else None
         self._diag = np.full(m, p0)
         self._eta = np.zeros(m)
         self._slot = np.full(m, -1, dtype=np.int64)  # hinge -> position in a local block
@@ -342,8 +344,10 @@ class HilbertMap:
             self.precision = sparse.diags(self._diag, format="csr")
             return
         assert gain is not None
-        if csr_scatter_add_block((prec.indptr, prec.indices, prec.data), gain, block, self._where):
+        triple = (prec.indptr, prec.indices, prec.data)
+        if self._where is not None and csr_scatter_add_block(triple, gain, block, self._where):
             return  # added in place: the coupling pattern held every entry
+        self._where = None  # re-assembled below: the explicit zeros are dropped
         pp, pj, px = csr_add_block((prec.indptr, prec.indices, prec.data), gain, block)
         m = self.n_hinges
         self.precision = sparse.csr_matrix((px, pj, pp), shape=(m, m))

@@ -369,37 +369,58 @@ class World:
         has travelled before is a lookup."""
         return self._edge_poses.get_or_create((u, v, n), lambda: self._make_edge(u, v, n))
 
-    def edge_apexes(self, u: int, v: int, n: int) -> NDArray[np.float64]:
-        """The apexes of the ``n`` poses ``t = 1/n … 1`` along edge ``u → v`` (n, 3)."""
+    def edge_pose_geometry(
+        self, u: int, v: int, n: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The ``n`` poses ``t = 1/n … 1`` along edge ``u → v``: apexes (n, 3) mm,
+        interpolated between the vertices, and unit axes (n, 3), the normals
+        interpolated and normalised. The one formula of the loop's sensing poses."""
         a, b = self.positions_mm[u], self.positions_mm[v]
         t = np.arange(1, n + 1) / n
-        out: NDArray[np.float64] = a + t[:, None] * (b - a)
-        return out
-
-    def _make_edge(self, u: int, v: int, n: int) -> _EdgePoses:
-        a, b = self.positions_mm[u], self.positions_mm[v]
-        t = np.arange(1, n + 1) / n
-        apexes = self.edge_apexes(u, v, n)
+        apexes = a + t[:, None] * (b - a)
         axes = (1 - t)[:, None] * self.normals[u] + t[:, None] * self.normals[v]
         axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        return apexes, axes
+
+    def tumor_hits(
+        self,
+        apexes: NDArray[np.float64],
+        axes: NDArray[np.float64],
+        candidates: NDArray[np.int64] | None = None,
+    ) -> list[NDArray[np.int64]]:
+        """The reachable tumor point ids (ascending) inside the cone of each pose (truth
+        side). ``candidates``: a superset to test (default: the chunks whose ball comes
+        within a cone's reach of the poses' bounding ball)."""
+        n = len(apexes)
+        if candidates is None:
+            chunks = self._tumor_chunks()
+            if chunks is None or not n:
+                return [np.zeros(0, dtype=np.int64)] * n
+            ptr, ids, centres, radii = chunks
+            c = apexes.mean(axis=0)
+            r = float(np.linalg.norm(apexes - c, axis=1).max())
+            candidates = chunk_candidates(ptr, ids, centres, radii + r, c, c, self._cone_reach_mm)
+        if not len(candidates):
+            return [candidates] * n
+        ptr, hit = cone_point_hits(
+            self.tumor_points_mm,
+            candidates,
+            apexes,
+            axes,
+            depth_mm=self.cone.depth_mm,
+            tan_half_angle=self.cone.tan_half_angle,
+        )
+        return [hit[ptr[k] : ptr[k + 1]] for k in range(n)]
+
+    def _make_edge(self, u: int, v: int, n: int) -> _EdgePoses:
+        apexes, axes = self.edge_pose_geometry(u, v, n)
         pose, ids = self.lattice.cone_points(self.cone, apexes, axes)
         bounds = np.searchsorted(pose, np.arange(n + 1))
         lattice_ids = [ids[bounds[k] : bounds[k + 1]] for k in range(n)]
         # Tumor points any of the poses' cones can hold lie within the cone's slant
-        # length of the edge (the apexes run along it): test only those (usually none).
-        near = self._tumor_points_near(a, b)
-        if len(near):
-            ptr, hit = cone_point_hits(
-                self.tumor_points_mm,
-                near,
-                apexes,
-                axes,
-                depth_mm=self.cone.depth_mm,
-                tan_half_angle=self.cone.tan_half_angle,
-            )
-            tumor_ids = [hit[ptr[k] : ptr[k + 1]] for k in range(n)]
-        else:
-            tumor_ids = [near] * n
+        # length of the edge (the apexes run along it): test only those (usually few).
+        near = self._tumor_points_near(self.positions_mm[u], self.positions_mm[v])
+        tumor_ids = self.tumor_hits(apexes, axes, near)
         counts = np.array([len(x) for x in lattice_ids], dtype=np.int64)
         return _EdgePoses(
             apexes, np.concatenate(lattice_ids), lattice_ids, tumor_ids, axes, pose, counts
