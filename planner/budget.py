@@ -72,6 +72,7 @@ _REPLAN_FIELD = {
     "gain-lookahead": "methods.gain_lookahead.replan_mm",
     "gain-hideable": "methods.gain_hideable.replan_mm",
     "boustrophedon": "methods.boustrophedon.replan_mm",
+    "gain-lesion": "methods.gain_lesion.replan_mm",
 }
 
 
@@ -230,7 +231,7 @@ def estimate_work(config: EpisodeConfig, size: ScenarioSize, method: str = "ours
     )
 
     # Map features: hinges within truncate · ℓ of a point, found among S offsets.
-    hinges = config.map.hinges
+    hinges = config.map.lattice_shape(box)
     m = float(math.prod(hinges))
     spacing = [d / (h - 1) if d > 0 else 1.0 for d, h in zip(box, hinges, strict=True)]
     ell = config.map.length_scale_factor * (sum(spacing) / 3.0)
@@ -309,6 +310,20 @@ def estimate_work(config: EpisodeConfig, size: ScenarioSize, method: str = "ours
         )
     )
 
+    # gain-lesion: the dilation of its tumor readings by the evidence ball, every iteration.
+    if method == "gain-lesion":
+        r_ev = config.methods.gain_lesion.evidence_radius_mm / lat
+        ev_ball = _mul(4.0 / 3.0 * math.pi, r_ev + 1.0, r_ev + 1.0, r_ev + 1.0)
+        terms.append(
+            Term(
+                "evidence",
+                _mul(q, 4.0) + _mul(17.0, ev_ball, ev_ball),
+                _mul(iterations, _mul(q, ev_ball) + _mul(ev_ball, ev_ball)),
+                ("methods.gain_lesion.evidence_radius_mm", "map.lattice_mm"),
+                f"dilation by a {ev_ball:.3g}-cell ball over {q:.3g} lattice cells every iteration",
+            )
+        )
+
     # Path searches: Dijkstra/A* over the workspace graph (E ≈ 4N edges).
     searches = 2.0
     search_field = "stop.max_iterations"
@@ -316,10 +331,10 @@ def estimate_work(config: EpisodeConfig, size: ScenarioSize, method: str = "ours
         section = getattr(config.methods, method.replace("-", "_"))
         searches += float(section.candidates)
         search_field = f"methods.{method.replace('-', '_')}.candidates"
-    elif method == "gain-lookahead":
-        la = config.methods.gain_lookahead
-        searches += float(la.candidates + la.first_k * la.second_k)
-        search_field = "methods.gain_lookahead.second_k"
+    elif method in ("gain-lookahead", "gain-lesion"):
+        section = getattr(config.methods, method.replace("-", "_"))
+        searches += float(section.candidates + section.first_k * section.second_k)
+        search_field = f"methods.{method.replace('-', '_')}.second_k"
     graph = _mul(n, 5.0, math.log2(n + 2.0))
     terms.append(
         Term(

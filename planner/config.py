@@ -36,6 +36,7 @@ __all__ = [
     "BoustrophedonConfig",
     "EpisodeConfig",
     "GainHideableConfig",
+    "GainLesionConfig",
     "GainLookaheadConfig",
     "GainRateConfig",
     "MapConfig",
@@ -67,6 +68,7 @@ METHODS = (
     "gain-rate",
     "gain-lookahead",
     "gain-hideable",
+    "gain-lesion",
 )
 
 #: Largest hinge count of the map (the paper's is 3468 = 17 × 17 × 12): the coupled
@@ -160,6 +162,13 @@ class MapConfig(_Section):
         description="Hinge lattice shape over the anatomy box (paper: 3468 = 17 × 17 × 12); "
         f"each axis 2..64, at most {MAX_HINGES} hinges in all.",
     )
+    hinge_layout: Literal["as-given", "isotropic"] = Field(
+        "as-given",
+        description="as-given: the lattice has the shape map.hinges; isotropic: as many "
+        "hinges as map.hinges has in all (at most), spread over the anatomy box at one "
+        "spacing on every axis (each axis 2..64), so a box that is thin along one axis "
+        "does not get its densest hinges there.",
+    )
     length_scale_factor: float = Field(
         0.8,
         gt=0.0,
@@ -234,6 +243,22 @@ class MapConfig(_Section):
         description="The step at which one look weighs 1 under per-mm (and a noisy sensor's "
         "per-point): weight per look = planner.step_mm / reference_step_mm (mm / mm).",
     )
+
+    def lattice_shape(self, extent_mm: tuple[float, float, float]) -> tuple[int, int, int]:
+        """The hinge lattice's shape over a box of these edge lengths: ``hinges``, or under
+        ``hinge_layout = isotropic`` the largest shape with one spacing on every axis and
+        at most ``prod(hinges)`` hinges (each axis 2..64), found by growing the spacing."""
+        given = (int(self.hinges[0]), int(self.hinges[1]), int(self.hinges[2]))
+        if self.hinge_layout == "as-given":
+            return given
+        ext = [max(float(e), 1e-9) for e in extent_mm]
+        total = math.prod(given)
+        s = (math.prod(ext) / total) ** (1.0 / 3.0) * 0.8  # starts below the answer
+        while True:
+            shape = [int(min(64, max(2, round(e / s) + 1))) for e in ext]
+            if math.prod(shape) <= total:
+                return (shape[0], shape[1], shape[2])
+            s *= 1.01
 
     @field_validator("hinges")
     @classmethod
@@ -415,6 +440,48 @@ class GainHideableConfig(GainRateConfig):
     )
 
 
+class GainLesionConfig(GainLookaheadConfig):
+    """``gain-lesion``: ``gain-lookahead`` that also values tissue next to tumor readings."""
+
+    evidence_radius_mm: float = Field(
+        8.0,
+        ge=0.0,
+        le=30.0,
+        description="Unsensed lattice points within this distance of a point whose readings "
+        "say tumor count as likely tumor (the rest of a found lesion), mm.",
+    )
+    evidence_probability: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="Tumor probability given to those points (at least; the map's own "
+        "calibrated occupancy where higher).",
+    )
+    floor: bool = Field(
+        False,
+        description="Value every unsensed point at least at base_rate: the map's smooth "
+        "occupancy cannot rule out a lesion smaller than its length scale.",
+    )
+    visibility_exponent: float = Field(
+        0.0,
+        ge=0.0,
+        le=4.0,
+        description="Weight each unsensed point by (median cone count / its cone count)^a: "
+        "tissue few poses can see (shallow, or at the reach's edge) is worth more where it "
+        "can be seen, before the probe leaves it behind; 0: off.",
+    )
+    lesion_volume_mm3: float = Field(
+        0.0,
+        ge=0.0,
+        le=1e6,
+        description="Count lesions, not volume: the unsensed points of each connected "
+        "region of evidence (calibrated occupancy > ½ or next to tumor readings) are "
+        "weighted by max(1, lesion_volume_mm3 / the region's volume), so the rest of a "
+        "small found lesion (which the metric counts as much as a large one) is worth as "
+        "much as a large one's; 0: off.",
+    )
+
+
 class MethodsConfig(_Section):
     """Tunables of the planners that have their own (section name = method name with
     ``_`` for ``-``)."""
@@ -424,6 +491,7 @@ class MethodsConfig(_Section):
     gain_rate: GainRateConfig = Field(default_factory=GainRateConfig)
     gain_lookahead: GainLookaheadConfig = Field(default_factory=GainLookaheadConfig)
     gain_hideable: GainHideableConfig = Field(default_factory=GainHideableConfig)
+    gain_lesion: GainLesionConfig = Field(default_factory=GainLesionConfig)
 
 
 class PriorConfig(_Section):

@@ -67,15 +67,36 @@ def hideable_points(
     valid = ids >= 0
     unobserved = np.zeros(ids.shape, dtype=bool)
     unobserved[valid] = ~np.asarray(observed, dtype=bool)[ids[valid]]
-    r = radius_mm / world.lattice.spacing_mm
-    k = int(np.floor(r + 1e-9))
-    g = np.arange(-k, k + 1)
-    x, y, z = np.meshgrid(g, g, g, indexing="ij")
-    ball = x**2 + y**2 + z**2 <= r**2 + 1e-9
+    ball = lattice_ball(radius_mm / world.lattice.spacing_mm)
     centres = ndimage.binary_erosion(unobserved, structure=ball, border_value=0)
     opening = ndimage.binary_dilation(centres, structure=ball) & unobserved
     out = np.zeros(len(observed), dtype=bool)
     out[ids[opening]] = True
+    return out
+
+
+def lattice_ball(r: float) -> NDArray[np.bool_]:
+    """The lattice offsets within ``r`` cells of the centre (a structuring element)."""
+    k = int(np.floor(r + 1e-9))
+    g = np.arange(-k, k + 1)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    return np.asarray(x**2 + y**2 + z**2 <= r**2 + 1e-9)
+
+
+def dilate_points(
+    world: SensingGeometry, points: NDArray[np.bool_], radius_mm: float
+) -> NDArray[np.bool_]:
+    """Query points within ``radius_mm`` of a marked one (``points``: (Q,) bool), by a
+    dilation of the lattice grid with a ball (the same element as :func:`hideable_points`)."""
+    ids = world.lattice.ids
+    valid = ids >= 0
+    grid = np.zeros(ids.shape, dtype=bool)
+    grid[valid] = np.asarray(points, dtype=bool)[ids[valid]]
+    near = ndimage.binary_dilation(
+        grid, structure=lattice_ball(radius_mm / world.lattice.spacing_mm)
+    )
+    out = np.zeros(len(points), dtype=bool)
+    out[ids[near & valid]] = True
     return out
 
 

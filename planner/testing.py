@@ -119,7 +119,7 @@ def reference_features(map_: HilbertMap, points_mm: NDArray[np.floating]) -> spa
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     ell = map_.length_scale_mm
     cut = map_.config.truncate * ell
-    shape = np.array(map_.config.hinges)
+    shape = np.array(map_.shape)
     half = np.ceil(cut / map_.spacing_mm).astype(int)
     offsets = np.stack(
         np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1

@@ -266,6 +266,11 @@ class Episode:
         self.map = world.new_map()
         self.observed = np.zeros(len(world.query_points_mm), dtype=bool)
         self._first_scratch = np.full(len(world.query_points_mm), -1, dtype=np.int64)
+        #: Per lattice point: the sum of its looks' soft labels and their count, and
+        #: whether they say tumor on average (:class:`PlanContext` ``positive``).
+        self.reading_sum = np.zeros(len(world.query_points_mm))
+        self.look_count = np.zeros(len(world.query_points_mm), dtype=np.int64)
+        self.positive = np.zeros(len(world.query_points_mm), dtype=bool)
         #: Observations not yet in the map: (lattice ids, soft labels, weights) batches.
         self.pending: list[tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]] = []
         self.detected = np.zeros(len(world.tumor_points_mm), dtype=bool)
@@ -372,6 +377,7 @@ class Episode:
             observed=self.observed,
             ei=self.ei,
             hideable=self.hideable,
+            positive=self.positive,
         )
 
     @property
@@ -413,6 +419,7 @@ class Episode:
         travel = self._look_travel(res, arcs) if self._evidence_mode() == "per-mm" else None
         ids, labels, weights = self.look_weights(seen, readings, travel)
         self.observed[seen] = True
+        self._record_readings(seen, readings)
         self.pending.append((ids, labels, weights))
         for arc, hits in zip(arcs, res.tumor_hits, strict=True):
             if len(hits):
@@ -423,6 +430,15 @@ class Episode:
                 if self.config.stop.rule == "oracle":
                     return True
         return False
+
+    def _record_readings(self, seen: NDArray[np.int64], readings: NDArray[np.float64]) -> None:
+        """Add looks to the per-point reading record behind :attr:`positive` (a point
+        whose looks' mean soft label exceeds ½ reads tumor)."""
+        if not len(seen):
+            return
+        np.add.at(self.reading_sum, seen, readings)
+        np.add.at(self.look_count, seen, 1)
+        self.positive[seen] = self.reading_sum[seen] > 0.5 * self.look_count[seen]
 
     def _look_travel(self, res: SensingResult, arcs: NDArray) -> NDArray[np.float64]:
         """The travel (mm) each look stands for: the arc length from the previous pose to

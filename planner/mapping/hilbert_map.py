@@ -65,7 +65,7 @@ from anatomap.planner.kernels import (
     rbf_support,
 )
 
-__all__ = ["HilbertMap", "hinge_lattice"]
+__all__ = ["HilbertMap", "hinge_lattice", "hinge_shape"]
 
 
 def _probit(
@@ -80,6 +80,14 @@ def _probit(
 
 #: The 26-neighbourhood of the hinge grid (one halo ring).
 _CUBE = ndimage.generate_binary_structure(3, 3)
+
+
+def hinge_shape(
+    box_min_mm: NDArray[np.floating], box_max_mm: NDArray[np.floating], config: MapConfig
+) -> tuple[int, int, int]:
+    """The hinge lattice's shape over a box (:meth:`MapConfig.lattice_shape`)."""
+    ext = np.asarray(box_max_mm, dtype=np.float64) - np.asarray(box_min_mm, dtype=np.float64)
+    return config.lattice_shape((float(ext[0]), float(ext[1]), float(ext[2])))
 
 
 def hinge_lattice(
@@ -149,7 +157,7 @@ def _initial_precision(hmap: HilbertMap, p0: float) -> tuple[sparse.csr_matrix, 
     if c.scope == "local" and c.update == "coupled":
         cut = c.truncate * hmap.length_scale_mm
         pattern = _coupling_pattern(
-            (int(c.hinges[0]), int(c.hinges[1]), int(c.hinges[2])),
+            hmap.shape,
             (float(hmap.spacing_mm[0]), float(hmap.spacing_mm[1]), float(hmap.spacing_mm[2])),
             float(cut),
         )
@@ -183,8 +191,10 @@ class HilbertMap:
         self.config = config or MapConfig()
         self.box_min_mm = np.asarray(box_min_mm, dtype=np.float64)
         self.box_max_mm = np.asarray(box_max_mm, dtype=np.float64)
+        #: The hinge lattice's shape (:func:`hinge_shape`).
+        self.shape = hinge_shape(self.box_min_mm, self.box_max_mm, self.config)
         self.hinges_mm, self.spacing_mm = hinge_lattice(
-            self.box_min_mm, self.box_max_mm, self.config.hinges
+            self.box_min_mm, self.box_max_mm, self.shape
         )
         self.length_scale_mm = float(self.config.length_scale_factor * self.spacing_mm.mean())
         self.n_hinges = len(self.hinges_mm)
@@ -219,7 +229,7 @@ class HilbertMap:
         ).reshape(-1, 3)
         base = np.rint((pts - self.box_min_mm) / self.spacing_mm).astype(np.int64)
         rows, cols, d2 = rbf_support(
-            pts, base, offsets, self.box_min_mm, self.spacing_mm, self.config.hinges, cut
+            pts, base, offsets, self.box_min_mm, self.spacing_mm, self.shape, cut
         )
         vals = np.exp(-d2 / (2.0 * ell * ell))
         return sparse.csr_matrix((vals, (rows, cols)), shape=(len(pts), self.n_hinges))
@@ -288,7 +298,7 @@ class HilbertMap:
         touched = np.zeros(self.n_hinges, dtype=bool)
         touched[phi.indices] = True
         if self.config.halo > 0:
-            grid = touched.reshape(self.config.hinges)
+            grid = touched.reshape(self.shape)
             grid = ndimage.binary_dilation(grid, _CUBE, iterations=self.config.halo)
             touched = grid.ravel()
         return np.flatnonzero(touched)

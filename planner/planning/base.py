@@ -66,6 +66,11 @@ class PlanContext:
     #: ``config.stop.min_tumor_radius_mm`` (:func:`anatomap.planner.stopping.hideable_points`),
     #: as the episode measured it this iteration (None: the planner computes it).
     hideable: NDArray[np.bool_] | None = None
+    #: (Q,) bool: lattice points whose readings so far say tumor (mean soft label of
+    #: their looks > ½): the sensor's own record, at the lattice's resolution, of tissue
+    #: the map's smooth occupancy may not resolve (a lesion of a few lattice points).
+    #: None: not tracked by the caller.
+    positive: NDArray[np.bool_] | None = None
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from anatomap.planner.errors import ConfigError
 from anatomap.planner.planning.base import Planner, PlannerFactory
 from anatomap.planner.planning.coverage import Boustrophedon
 from anatomap.planner.planning.informed import GainHideable, GainLookahead, GainRate
+from anatomap.planner.planning.lesion import GainLesion
 from anatomap.planner.planning.oracle import Oracle
 from anatomap.planner.planning.paper import (
     AStarDistance,
@@ -55,6 +56,7 @@ _BUILTIN: dict[str, PlannerFactory] = {
         GainRate,
         GainLookahead,
         GainHideable,
+        GainLesion,
     )
 }
 assert tuple(_BUILTIN) == METHODS, "METHODS and the built-in registry disagree"

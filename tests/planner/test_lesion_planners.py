@@ -1,0 +1,141 @@
+"""gain-lesion (issue 10): the sensor's readings in the planner's context, the evidence,
+visibility and lesion weights; the isotropic hinge layout."""
+
+import numpy as np
+import pytest
+
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.episode import run_episode
+from anatomap.planner.episode.loop import open_episode
+from anatomap.planner.planning.base import PlanContext
+from anatomap.planner.planning.lesion import GainLesion
+from anatomap.planner.sensing.world import World, build_world
+from anatomap.planner.stopping import dilate_points
+from anatomap.planner.testing import tiny_config, tiny_scenario
+
+
+def _ctx(world: World, cfg: EpisodeConfig, *, observed=None, positive=None, occ=None):
+    q = len(world.query_points_mm)
+    return PlanContext(
+        geometry=world.geometry,
+        config=cfg,
+        g=np.zeros(world.graph.n),
+        occupancy=np.full(q, 0.5) if occ is None else occ,
+        observed=np.zeros(q, bool) if observed is None else observed,
+        ei=np.zeros(q),
+        positive=positive,
+    )
+
+
+def test_positive_record_is_the_readings_of_the_noiseless_sensor():
+    scn, cfg = tiny_scenario(), tiny_config()
+    world = build_world(scn, cfg)
+    ep = open_episode(world, "gain-lesion", cfg, 0, seed=1)
+    for _ in range(6):
+        if ep.done or ep.plan() is None:
+            break
+        ep.advance()
+    looked = ep.look_count > 0
+    assert looked.any()
+    # Noiseless: a point's readings are its truth label, so positive = seen ∧ tumor.
+    np.testing.assert_array_equal(ep.positive, looked & world.query_labels)
+    np.testing.assert_array_equal(looked, ep.observed)
+    assert ep.context().positive is ep.positive
+
+
+def test_dilate_points_matches_a_distance_query():
+    world = World(tiny_scenario(), tiny_config())
+    rng = np.random.default_rng(2)
+    q = len(world.query_points_mm)
+    marked = rng.random(q) < 0.02
+    pts = world.query_points_mm
+    for r in (0.0, 4.0, 6.5, 9.0):
+        got = dilate_points(world.geometry, marked, r)
+        d = np.linalg.norm(pts[:, None, :] - pts[marked][None, :, :], axis=2).min(axis=1)
+        np.testing.assert_array_equal(got, d <= r + 1e-6)
+
+
+def test_gain_lesion_values_the_unsensed_rest_of_a_read_lesion():
+    cfg = tiny_config()
+    world = World(tiny_scenario(), cfg)
+    q = len(world.query_points_mm)
+    pts = world.query_points_mm
+    centre = pts[q // 2]
+    d = np.linalg.norm(pts - centre, axis=1)
+    observed = d < 3.0
+    positive = observed.copy()  # a lesion read as tumor at its sensed core
+    # The map has not resolved it: occupancy 0.02 all around (as on phantom lits-5).
+    occ = np.full(q, 0.02)
+    planner = GainLesion(cfg)
+    vq = cfg.map.lattice_mm**3
+    s = cfg.methods.gain_lesion
+    w = planner.weights(_ctx(world, cfg, observed=observed, positive=positive, occ=occ))
+    near = (d <= s.evidence_radius_mm) & ~observed  # within R of the (read) centre
+    # Sensed points carry nothing; their unsensed neighbours at least the evidence value.
+    assert np.all(w[observed] == 0.0)
+    assert np.all(w[near] >= s.evidence_probability * vq - 1e-9)
+    far = d > 30.0
+    assert np.all(w[far] < 0.01 * vq)
+    # Without a reading record it is gain-lookahead's weight.
+    w0 = planner.weights(_ctx(world, cfg, observed=observed, positive=None, occ=occ))
+    assert np.all(w0[near] < 0.01 * vq)
+
+
+def test_gain_lesion_reaches_the_target_on_the_tiny_scenario():
+    res = run_episode(tiny_scenario(), "gain-lesion", config=tiny_config(), seed=3)
+    assert res.reached and res.stop_reason == "target"
+
+
+def test_lesion_factors_weigh_small_regions_up_to_the_reference_volume():
+    cfg = tiny_config()
+    world = World(tiny_scenario(), cfg)
+    q = len(world.query_points_mm)
+    pts = world.query_points_mm
+    vq = cfg.map.lattice_mm**3
+    a = np.linalg.norm(pts - pts[0], axis=1) < 0.1  # one lattice point
+    far = np.linalg.norm(pts - pts[0], axis=1)
+    b = (far > 20) & (far < 32)  # a large shell, far away
+    ctx = _ctx(world, cfg)
+    from anatomap.planner.planning.lesion import lesion_factors
+
+    f = lesion_factors(ctx, a | b, 10 * vq)
+    assert f[a][0] == pytest.approx(10.0)  # a 1-point region: 10 × (capped below by 1)
+    assert np.all(f[~(a | b)] == 1.0)
+    big = b.sum()
+    assert big > 10  # the shell is one or more regions larger than the reference
+    assert np.all(f[b] >= 1.0) and np.all(f[b] <= 10.0)
+    np.testing.assert_array_equal(lesion_factors(ctx, np.zeros(q, bool), 10 * vq), np.ones(q))
+
+
+def test_visibility_weights_favour_points_few_cones_see():
+    cfg = tiny_config().replace(methods={"gain_lesion": {"visibility_exponent": 1.0}})
+    world = World(tiny_scenario(), cfg)
+    q = len(world.query_points_mm)
+    planner = GainLesion(cfg)
+    w = planner.weights(_ctx(world, cfg, positive=np.zeros(q, bool)))
+    counts = np.diff(world.incidence_csc.indptr)
+    # Uninformed map: every point is worth base-rate volume × median count / count.
+    expected = (
+        cfg.methods.gain_lesion.base_rate
+        * cfg.map.lattice_mm**3
+        * np.median(counts)
+        / np.maximum(counts, 1)
+    )
+    np.testing.assert_allclose(w, expected, rtol=1e-9)
+
+
+def test_isotropic_hinge_layout_keeps_the_count_and_evens_the_spacing():
+    from anatomap.planner.config import MapConfig
+    from anatomap.planner.mapping.hilbert_map import HilbertMap, hinge_shape
+
+    lo, hi = np.zeros(3), np.array([150.0, 71.0, 150.0])
+    assert hinge_shape(lo, hi, MapConfig()) == (17, 17, 12)  # as given (the paper)
+    iso = MapConfig(hinge_layout="isotropic")
+    shape = hinge_shape(lo, hi, iso)
+    assert np.prod(shape) <= 17 * 17 * 12 and np.prod(shape) > 0.85 * 17 * 17 * 12
+    hmap = HilbertMap(lo, hi, iso)
+    assert hmap.shape == shape and hmap.n_hinges == np.prod(shape)
+    assert hmap.spacing_mm.max() / hmap.spacing_mm.min() < 1.15
+    # A degenerate box still gets 2..64 per axis.
+    tiny = hinge_shape(lo, np.array([1000.0, 1.0, 1.0]), iso)
+    assert all(2 <= n <= 64 for n in tiny) and np.prod(tiny) <= 17 * 17 * 12
