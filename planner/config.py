@@ -457,10 +457,12 @@ class GainLesionConfig(GainLookaheadConfig):
         description="Tumor probability given to those points (at least; the map's own "
         "calibrated occupancy where higher).",
     )
-    floor: bool = Field(
-        False,
-        description="Value every unsensed point at least at base_rate: the map's smooth "
-        "occupancy cannot rule out a lesion smaller than its length scale.",
+    floor: Literal["off", "all", "hideable"] = Field(
+        "all",
+        description="Value unsensed points at least at base_rate, as if the map had not "
+        "seen their neighbours (its smooth occupancy cannot rule out a lesion smaller than "
+        "its length scale): all of them, or those that could hide a whole untouched tumor "
+        "of stop.min_tumor_radius_mm (PlanContext.hideable); off: the map's value.",
     )
     visibility_exponent: float = Field(
         0.0,
@@ -469,16 +471,6 @@ class GainLesionConfig(GainLookaheadConfig):
         description="Weight each unsensed point by (median cone count / its cone count)^a: "
         "tissue few poses can see (shallow, or at the reach's edge) is worth more where it "
         "can be seen, before the probe leaves it behind; 0: off.",
-    )
-    lesion_volume_mm3: float = Field(
-        0.0,
-        ge=0.0,
-        le=1e6,
-        description="Count lesions, not volume: the unsensed points of each connected "
-        "region of evidence (calibrated occupancy > ½ or next to tumor readings) are "
-        "weighted by max(1, lesion_volume_mm3 / the region's volume), so the rest of a "
-        "small found lesion (which the metric counts as much as a large one) is worth as "
-        "much as a large one's; 0: off.",
     )
 
 

@@ -1,38 +1,53 @@
-"""``gain-lesion``: information per distance that counts the sensor's tumor readings.
+"""``gain-lesion``: information per distance that trusts the sensor over the smooth map.
 
-Diagnosis (issue 10, phantoms suite): the long trials of every map-based planner are
-the ones with a small lesion (6–9 mm, a handful of 4 mm lattice points). The paper's
-metric weighs each tumor alike (500 points each, so a small lesion is half of a
-two-tumor target), but the Hilbert map, at its hinge spacing of 5–14 mm, cannot
-represent such a lesion: on phantom ``lits-5`` a lesion whose four lattice points had
-all been read as tumor still had occupancy 0.02–0.10, and the unsensed tissue around it
-0.03. The information-rate planners value unsensed tissue by that occupancy, so they
-walk away from a found lesion's unsensed rest, and come back to it only when
-everything else is covered.
+Diagnosis (issue 10): why the gain-* planners lose on some phantoms. Their long trials
+are the ones with a small lesion (5–9 mm: a handful of 4 mm lattice points). The
+paper's metric weighs every tumor alike (500 points each, so a small lesion is half of
+a two-tumor target), but the Hilbert map, at its hinge spacing of 5–14 mm on the
+phantoms' boxes, cannot represent such a lesion: on phantom ``lits-5`` a lesion whose
+four lattice points had all been read as tumor still had occupancy 0.02–0.10, and the
+unsensed tissue around it 0.01–0.03. The information-rate planners value an unsensed
+point by that occupancy, recalibrated to the base rate ρ = 1 %, i.e. about 10⁻⁴ next
+to sensed healthy tissue against 10⁻² for tissue far from any look. So they leave
+pockets beside every swath and do not finish a lesion whose readings they have seen;
+both are swept only when nothing else is left, at the end of a long trial. On
+``phantoms-dev`` (development seed 11) ``gain-rate`` averages 89 cm on the 8 phantoms
+with a lesion under 10 mm and 30 cm on the 4 without; its four longest phantoms (5.5–15×
+the oracle) all have one. Workspace shape does not explain it (every phantom's workspace
+is a grid of 3300–3600 poses), nor does the replanning distance (10–30 mm among the
+gain-* planners, which all lose there).
 
-This planner is :class:`~anatomap.planner.planning.informed.GainLookahead` with one
-change to the weights: an unsensed lattice point within ``evidence_radius_mm`` of a
-point whose readings say tumor (:attr:`PlanContext.positive`: the mean soft label of
-its looks exceeds ½) is valued as tumor with probability at least
-``evidence_probability``. The readings are the sensor's own record (no ground truth);
-with a noisy sensor a point needs more tumor than healthy evidence in its looks.
-Optionally (``floor``), no unsensed point is valued below the base rate.
+The planner is :class:`~anatomap.planner.planning.informed.GainLookahead` with the
+map's value of unsensed tissue corrected in two ways, from the sensor's own record
+(no ground truth):
+
+- **Readings.** An unsensed lattice point within ``evidence_radius_mm`` (8 mm) of a
+  point whose readings say tumor (:attr:`PlanContext.positive`: the mean soft label of
+  its looks exceeds ½; with a noisy sensor that takes more tumor than healthy looks) is
+  worth at least ``evidence_probability`` (½) of tumor: the rest of a found lesion.
+- **Floor** (``floor``). An unsensed point is worth at least the base rate ρ, as if no
+  neighbour had been seen: the map's smoothing cannot rule out a lesion smaller than its
+  length scale, so sensed healthy tissue next door is no evidence that it is healthy.
+  ``hideable`` applies the floor only where a whole untouched tumor of
+  ``stop.min_tumor_radius_mm`` could hide.
+
+A further weight, ``visibility_exponent`` (tissue that few cones see counts more), was
+measured and is off by default.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from anatomap.planner.config import EpisodeConfig, GainLesionConfig
 from anatomap.planner.mapping.information import calibrate
 from anatomap.planner.planning.base import PlanContext
 from anatomap.planner.planning.informed import GainLookahead
 from anatomap.planner.sensing.world import SensingGeometry
-from anatomap.planner.stopping import dilate_points
+from anatomap.planner.stopping import dilate_points, hideable_points
 
-__all__ = ["GainLesion", "lesion_factors"]
+__all__ = ["GainLesion"]
 
 
 class GainLesion(GainLookahead):
@@ -61,12 +76,17 @@ class GainLesion(GainLookahead):
         s = self.settings
         vq = ctx.config.map.lattice_mm**3
         mu = calibrate(ctx.occupancy, s.base_rate)
-        if s.floor:
+        if s.floor == "all":
             mu = np.maximum(mu, s.base_rate)
+        elif s.floor == "hideable":
+            hide = ctx.hideable
+            if hide is None:
+                hide = hideable_points(
+                    ctx.geometry, ctx.observed, ctx.config.stop.min_tumor_radius_mm
+                )
+            mu[hide] = np.maximum(mu[hide], s.base_rate)
         near = self.near_evidence(ctx)
         mu[near] = np.maximum(mu[near], s.evidence_probability)
-        if s.lesion_volume_mm3 > 0:
-            mu *= lesion_factors(ctx, near | (mu > 0.5), s.lesion_volume_mm3)
         if s.visibility_exponent > 0:
             mu *= self._scarcity(ctx.geometry)
         return np.where(ctx.observed, 0.0, mu * vq)
@@ -79,26 +99,3 @@ class GainLesion(GainLookahead):
             a = self.settings.visibility_exponent
             self._scarce = (geometry, (float(np.median(counts)) / counts) ** a)
         return self._scarce[1]
-
-
-def lesion_factors(
-    ctx: PlanContext, evidence: NDArray[np.bool_], lesion_volume_mm3: float
-) -> NDArray[np.float64]:
-    """Per lattice point: ``max(1, lesion_volume_mm3 / V)`` inside a connected region
-    of ``evidence`` (26-connected on the lattice grid) of volume ``V``, 1 elsewhere."""
-    out = np.ones(len(evidence))
-    if not evidence.any():
-        return out
-    ids = ctx.geometry.lattice.ids
-    valid = ids >= 0
-    grid = np.zeros(ids.shape, dtype=bool)
-    grid[valid] = evidence[ids[valid]]
-    labels, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    if n == 0:
-        return out
-    vq = ctx.config.map.lattice_mm**3
-    sizes = np.bincount(labels.ravel(), minlength=n + 1).astype(np.float64) * vq
-    factor = np.maximum(1.0, lesion_volume_mm3 / np.maximum(sizes, vq))
-    factor[0] = 1.0
-    out[ids[valid]] = factor[labels[valid]]
-    return out

@@ -2,7 +2,6 @@
 visibility and lesion weights; the isotropic hinge layout."""
 
 import numpy as np
-import pytest
 
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.episode import run_episode
@@ -66,6 +65,7 @@ def test_gain_lesion_values_the_unsensed_rest_of_a_read_lesion():
     positive = observed.copy()  # a lesion read as tumor at its sensed core
     # The map has not resolved it: occupancy 0.02 all around (as on phantom lits-5).
     occ = np.full(q, 0.02)
+    cfg = cfg.replace(methods={"gain_lesion": {"floor": "off"}})
     planner = GainLesion(cfg)
     vq = cfg.map.lattice_mm**3
     s = cfg.methods.gain_lesion
@@ -84,27 +84,6 @@ def test_gain_lesion_values_the_unsensed_rest_of_a_read_lesion():
 def test_gain_lesion_reaches_the_target_on_the_tiny_scenario():
     res = run_episode(tiny_scenario(), "gain-lesion", config=tiny_config(), seed=3)
     assert res.reached and res.stop_reason == "target"
-
-
-def test_lesion_factors_weigh_small_regions_up_to_the_reference_volume():
-    cfg = tiny_config()
-    world = World(tiny_scenario(), cfg)
-    q = len(world.query_points_mm)
-    pts = world.query_points_mm
-    vq = cfg.map.lattice_mm**3
-    a = np.linalg.norm(pts - pts[0], axis=1) < 0.1  # one lattice point
-    far = np.linalg.norm(pts - pts[0], axis=1)
-    b = (far > 20) & (far < 32)  # a large shell, far away
-    ctx = _ctx(world, cfg)
-    from anatomap.planner.planning.lesion import lesion_factors
-
-    f = lesion_factors(ctx, a | b, 10 * vq)
-    assert f[a][0] == pytest.approx(10.0)  # a 1-point region: 10 × (capped below by 1)
-    assert np.all(f[~(a | b)] == 1.0)
-    big = b.sum()
-    assert big > 10  # the shell is one or more regions larger than the reference
-    assert np.all(f[b] >= 1.0) and np.all(f[b] <= 10.0)
-    np.testing.assert_array_equal(lesion_factors(ctx, np.zeros(q, bool), 10 * vq), np.ones(q))
 
 
 def test_visibility_weights_favour_points_few_cones_see():
@@ -139,3 +118,34 @@ def test_isotropic_hinge_layout_keeps_the_count_and_evens_the_spacing():
     # A degenerate box still gets 2..64 per axis.
     tiny = hinge_shape(lo, np.array([1000.0, 1.0, 1.0]), iso)
     assert all(2 <= n <= 64 for n in tiny) and np.prod(tiny) <= 17 * 17 * 12
+
+
+def test_floor_values_unsensed_tissue_at_least_at_the_base_rate():
+    cfg = tiny_config()
+    world = World(tiny_scenario(), cfg)
+    q = len(world.query_points_mm)
+    vq = cfg.map.lattice_mm**3
+    rho = cfg.methods.gain_lesion.base_rate
+    observed = np.zeros(q, bool)
+    observed[: q // 3] = True
+    occ = np.full(q, 0.02)  # the map's smoothing says "healthy" next to sensed tissue
+    occ[-5:] = 0.9  # and "tumor" somewhere
+    ctx = _ctx(world, cfg, observed=observed, positive=np.zeros(q, bool), occ=occ)
+    w_all = GainLesion(cfg).weights(ctx)  # the default floor: all
+    assert cfg.methods.gain_lesion.floor == "all"
+    np.testing.assert_allclose(w_all[~observed][:-5], rho * vq)
+    from anatomap.planner.mapping.information import calibrate
+
+    np.testing.assert_allclose(w_all[-5:], calibrate(np.full(5, 0.9), rho) * vq)  # > ρ
+    assert np.all(w_all[observed] == 0.0)
+    off = cfg.replace(methods={"gain_lesion": {"floor": "off"}})
+    w_off = GainLesion(off).weights(ctx)
+    assert np.all(w_off[~observed][:-5] < 0.001 * vq)
+    hide = cfg.replace(methods={"gain_lesion": {"floor": "hideable"}})
+    from anatomap.planner.stopping import hideable_points
+
+    h = hideable_points(world.geometry, observed, cfg.stop.min_tumor_radius_mm)
+    w_h = GainLesion(hide).weights(ctx)
+    free = ~observed & (occ < 0.5)
+    np.testing.assert_allclose(w_h[free & h], rho * vq)
+    np.testing.assert_allclose(w_h[free & ~h], w_off[free & ~h])
