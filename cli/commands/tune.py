@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "both this way). λ is planner.lam; "
         "the threshold goes to the field the method reads: planner.replan_mm (ours, "
         "straight-line, astar-distance, dijkstra-ei, oracle) or methods.<method>.replan_mm "
-        "(boustrophedon, gain-rate, gain-lookahead, gain-hideable). ours-noreplan never "
+        "(boustrophedon, gain-rate, gain-lookahead, gain-hideable, gain-lesion). ours-noreplan "
+        "never "
         "replans: only λ is tuned, and --thresholds-mm is refused.",
     )
     src = p.add_mutually_exclusive_group()

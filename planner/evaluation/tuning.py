@@ -55,6 +55,7 @@ REPLAN_FIELDS: dict[str, tuple[str, ...] | None] = {
     "gain-rate": ("methods", "gain_rate", "replan_mm"),
     "gain-lookahead": ("methods", "gain_lookahead", "replan_mm"),
     "gain-hideable": ("methods", "gain_hideable", "replan_mm"),
+    "gain-lesion": ("methods", "gain_lesion", "replan_mm"),
 }
 
 

@@ -6,6 +6,8 @@ baselines, the oracle, the planners beyond the paper, and the registry.
   ``dijkstra-ei``;
 - :mod:`.oracle` — ``oracle`` (knows the tumors, through its own channel);
 - :mod:`.informed` — ``gain-rate``, ``gain-lookahead``, ``gain-hideable``;
+- :mod:`.lesion` — ``gain-lesion`` (``gain-lookahead`` that trusts the tumor readings
+  and floors the value of unsensed tissue at the base rate);
 - :mod:`.coverage` — ``boustrophedon``;
 - :mod:`.registry` — names to planners, built-in and third-party (entry points).
 """
