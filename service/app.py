@@ -22,7 +22,7 @@ from anatomap.service.deps import require_token
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import install_error_handlers
 from anatomap.service.guard import RequestGuard
-from anatomap.service.jobstore import JobStore
+from anatomap.service.jobstore import JobStore, WalCheckpointer
 from anatomap.service.jobwriter import JobWriter
 from anatomap.service.routers import health, jobs, scenarios, sessions
 from anatomap.service.sessions_host import SessionHost
@@ -43,12 +43,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     settings.ensure_dirs()
     store = JobStore(settings.database)
+    checkpointer = WalCheckpointer(store)
     dispatcher = Dispatcher(settings, store)
     writer = JobWriter(store, settings.jobs_dir, dispatcher.wake)
     session_host = SessionHost(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        checkpointer.start()  # WAL checkpoints off the commits (see jobstore)
         await dispatcher.start()  # recovery first: no submission is accepted before it
         writer.start()
         session_host.start()
@@ -58,6 +60,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await asyncio.to_thread(writer.stop)  # what was handed over is written
             await dispatcher.stop()  # then: running jobs are re-queued as before
             await asyncio.to_thread(session_host.stop)
+            await asyncio.to_thread(checkpointer.stop)
 
     app = FastAPI(
         title="anatomap",
@@ -73,6 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.job_store = store
     app.state.dispatcher = dispatcher
     app.state.job_writer = writer
+    app.state.wal_checkpointer = checkpointer
     app.state.session_host = session_host
     install_error_handlers(app)
     app.add_middleware(ServerTiming)

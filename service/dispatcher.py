@@ -222,8 +222,12 @@ class Dispatcher:
         def prepare() -> None:
             files.dir.mkdir(parents=True, exist_ok=True)
             files.attempt_file.write_text(str(job.attempts))
+            # Not fsync'd: like the claim it follows (JobStore.claim_next), losing it
+            # to a power cut only means the job runs again; the terminal line is.
             append_event(
-                files.events, {"type": "state", "state": "running", "attempt": job.attempts}
+                files.events,
+                {"type": "state", "state": "running", "attempt": job.attempts},
+                durable=False,
             )
 
         try:

@@ -1,19 +1,38 @@
-"""The job database: one SQLite table, WAL mode, every change committed before it is
-acknowledged (``synchronous=FULL``), so a job answered with 202 survives a crash.
+"""The job database: one SQLite table, WAL mode, every change that a client is answered
+about committed durably before the answer (``synchronous=FULL``), so a job answered with
+202 survives a crash and a power cut.
 
 States: ``queued`` → ``running`` → ``succeeded`` | ``failed`` | ``cancelled``; a queued job
 can be cancelled directly; a running job interrupted by a crash goes back to ``queued``
 (up to ``max_attempts`` runs) or to ``failed`` with the reason.
+
+Two costs are kept off the commits that accept jobs:
+
+* **Checkpoints.** SQLite's auto-checkpoint runs inside whichever commit crosses its
+  threshold (copying the WAL into the database file and fsyncing both). Here a
+  :class:`WalCheckpointer` thread checkpoints (``PASSIVE``: it never blocks a writer) from
+  its own connection shortly after commits, which keeps the WAL short, so the next
+  commits overwrite WAL blocks that already exist instead of growing the file (an
+  ``fdatasync`` that grows a file waits for a filesystem journal commit). The
+  connections keep an auto-checkpoint at :data:`BACKSTOP_PAGES` only as a bound, should
+  the thread fall behind (readers holding old snapshots) or not run.
+* **The ``running`` transition** (:meth:`JobStore.claim_next`) commits on a second
+  connection with ``synchronous=NORMAL``: no fsync of its own. A ``kill -9`` loses no
+  committed WAL frame whatever the setting (the kernel has it); only a power cut before
+  the next durable commit (which fsyncs the WAL file, these frames with it) can undo it,
+  and then the job is simply queued again and runs as that attempt again. Acceptances,
+  terminal states, cancels and re-queues stay ``synchronous=FULL``.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import sqlite3
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +40,13 @@ from typing import Any
 
 from anatomap.planner.errors import AnatomapError
 
-__all__ = ["Job", "JobStore", "QueueFull", "queue_full"]
+__all__ = ["BACKSTOP_PAGES", "Job", "JobStore", "QueueFull", "WalCheckpointer", "queue_full"]
+
+log = logging.getLogger("anatomap.service")
+
+#: Every connection's own auto-checkpoint (WAL pages, 4 KiB each): only reached if the
+#: background :class:`WalCheckpointer` falls behind or is not running (tools, tests).
+BACKSTOP_PAGES = 4000
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -90,19 +115,30 @@ class JobStore:
         # by sleeping (up to 100 ms a try), which under load costs far more than a lock.
         self._write_lock = threading.Lock()
         self._local = threading.local()
+        #: Told after every commit (a :class:`WalCheckpointer`, when one runs).
+        self.committed: Callable[[], None] | None = None
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
             db.executescript(_SCHEMA)
 
+    def connection(self, *, durable: bool = True) -> sqlite3.Connection:
+        """A new connection to the database, as the store opens its own: ``durable``
+        commits fsync the WAL (``synchronous=FULL``), others do not (``NORMAL``)."""
+        db = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+        db.row_factory = sqlite3.Row
+        db.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
+        db.execute(f"PRAGMA wal_autocheckpoint={BACKSTOP_PAGES}")
+        return db
+
     @contextmanager
-    def _connect(self) -> Iterator[sqlite3.Connection]:
-        """This thread's connection (opened once per thread and kept)."""
-        db: sqlite3.Connection | None = getattr(self._local, "db", None)
+    def _connect(self, *, durable: bool = True) -> Iterator[sqlite3.Connection]:
+        """This thread's connection (opened once per thread and kept); ``durable=False``:
+        its second connection, whose commits are not fsync'd (see the module docstring)."""
+        name = "db" if durable else "relaxed"
+        db: sqlite3.Connection | None = getattr(self._local, name, None)
         if db is None:
-            db = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
-            db.row_factory = sqlite3.Row
-            db.execute("PRAGMA synchronous=FULL")
-            self._local.db = db
+            db = self.connection(durable=durable)
+            setattr(self._local, name, db)
         yield db
 
     @contextmanager
@@ -113,8 +149,8 @@ class JobStore:
             yield db
 
     @contextmanager
-    def _transaction(self) -> Iterator[sqlite3.Connection]:
-        with self._write_lock, self._connect() as db:
+    def _transaction(self, *, durable: bool = True) -> Iterator[sqlite3.Connection]:
+        with self._write_lock, self._connect(durable=durable) as db:
             db.execute("BEGIN IMMEDIATE")
             try:
                 yield db
@@ -122,6 +158,8 @@ class JobStore:
                 db.execute("ROLLBACK")
                 raise
             db.execute("COMMIT")
+        if self.committed is not None:
+            self.committed()
 
     @staticmethod
     def new_id() -> str:
@@ -168,8 +206,11 @@ class JobStore:
             return [Job.from_row(r) for r in db.execute(query, args).fetchall()]
 
     def claim_next(self) -> Job | None:
-        """Move the oldest queued job to ``running`` (one more attempt) and return it."""
-        with self._transaction() as db:
+        """Move the oldest queued job to ``running`` (one more attempt) and return it.
+
+        Not fsync'd on its own (see the module docstring): after a power cut that undoes
+        it, the job is queued again with the same attempt count and simply runs again."""
+        with self._transaction(durable=False) as db:
             row = db.execute(
                 "SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1"
             ).fetchone()
@@ -227,3 +268,64 @@ class JobStore:
         with self._connect() as db:
             (n,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state = ?", (state,)).fetchone()
         return int(n)
+
+
+class WalCheckpointer:
+    """Checkpoints the store's WAL from its own thread and connection, off the commits.
+
+    Every commit wakes it (:attr:`JobStore.committed`); it then waits ``delay_s`` (so a
+    burst of commits costs one checkpoint) and runs ``PRAGMA wal_checkpoint(PASSIVE)``,
+    which copies the committed WAL frames into the database file and fsyncs it without
+    blocking writers. Once a checkpoint has copied everything, the next commit starts
+    the WAL over from its beginning, so the WAL file stays at the size of a few bursts.
+    ``checkpoints`` and ``incomplete`` count what it did (benchmarks, tests).
+    """
+
+    def __init__(self, store: JobStore, *, delay_s: float = 0.2) -> None:
+        self.store = store
+        self.delay_s = delay_s
+        self.checkpoints = 0
+        #: Checkpoints that could not copy every frame (a reader held an old snapshot or
+        #: a writer added frames meanwhile): the next one catches up.
+        self.incomplete = 0
+        self._wake = threading.Event()
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.store.committed = self._wake.set
+        self._thread = threading.Thread(
+            target=self._run, name="anatomap-wal-checkpoint", daemon=True
+        )
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread (after one last checkpoint of what is committed)."""
+        if self.store.committed == self._wake.set:
+            self.store.committed = None
+        self._stopping = True
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def _run(self) -> None:
+        db = self.store.connection()
+        try:
+            while not self._stopping:
+                self._wake.wait()
+                if not self._stopping:
+                    time.sleep(self.delay_s)  # let the burst finish first
+                self._wake.clear()
+                try:
+                    self.checkpoint(db)
+                except sqlite3.Error:
+                    log.exception("WAL checkpoint failed (the next commit retries it)")
+        finally:
+            db.close()
+
+    def checkpoint(self, db: sqlite3.Connection) -> None:
+        busy, frames, copied = db.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+        self.checkpoints += 1
+        if busy or copied < frames:
+            self.incomplete += 1
