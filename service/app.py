@@ -46,6 +46,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     checkpointer = WalCheckpointer(store)
     dispatcher = Dispatcher(settings, store)
     writer = JobWriter(store, settings.jobs_dir, dispatcher.wake)
+    dispatcher.writer = writer  # job outcomes are committed in the writer's batches
     session_host = SessionHost(settings)
 
     @asynccontextmanager

@@ -28,6 +28,7 @@ from typing import Any
 from anatomap.service.eventlog import append_event, is_terminal, read_events, repair
 from anatomap.service.jobfiles import JOB_ID_PATTERN, JobFiles
 from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.jobwriter import JobWriter, WriterStopped
 from anatomap.service.pool import LocalPool
 from anatomap.service.settings import Settings
 from anatomap.service.worker import log_internal_error, run_job
@@ -113,8 +114,11 @@ def _record(
     state: str,
     error: str | None,
     summary: dict[str, Any] | None = None,
+    writer: JobWriter | None = None,
 ) -> None:
-    """Append the terminal event, then record it in the database (in that order)."""
+    """Append the terminal event (fsync'd), then record it in the database (in that
+    order): in the job writer's next batch commit when ``writer`` is given (the server),
+    else in a commit of its own (recovery at start-up, before the writer runs)."""
     files = JobFiles.of(settings.jobs_dir, job.id)
     event: dict[str, Any] = {"type": "state", "state": state, "attempt": job.attempts}
     if error:
@@ -122,6 +126,12 @@ def _record(
     if summary:
         event["summary"] = summary
     append_event(files.events, event)
+    if writer is not None:
+        try:
+            writer.finish_nowait(job.id, state, error=error, summary=summary).result()
+            return
+        except WriterStopped:
+            pass  # shutting down: record it directly
     store.finish(job.id, state, error=error, summary=summary)
 
 
@@ -141,6 +151,8 @@ class Dispatcher:
         self._task: asyncio.Task[None] | None = None
         self._loop_ref: asyncio.AbstractEventLoop | None = None
         self._stopping = False
+        #: The job writer, once the app has made it: outcomes are committed in its batches.
+        self.writer: JobWriter | None = None
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -292,6 +304,7 @@ class Dispatcher:
                 outcome["state"],
                 outcome.get("error"),
                 outcome.get("summary"),
+                self.writer,
             )
         except Exception:
             log.exception("could not record the outcome of job %s", job.id)

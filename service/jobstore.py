@@ -40,7 +40,15 @@ from typing import Any
 
 from anatomap.planner.errors import AnatomapError
 
-__all__ = ["BACKSTOP_PAGES", "Job", "JobStore", "QueueFull", "WalCheckpointer", "queue_full"]
+__all__ = [
+    "BACKSTOP_PAGES",
+    "Job",
+    "JobStore",
+    "QueueFull",
+    "WalCheckpointer",
+    "finish_in",
+    "queue_full",
+]
 
 log = logging.getLogger("anatomap.service")
 
@@ -231,14 +239,12 @@ class JobStore:
         error: str | None = None,
         summary: dict[str, Any] | None = None,
     ) -> bool:
-        """Record a terminal state for a running or queued job; False if already final."""
+        """Record a terminal state for a running or queued job in its own commit; False
+        if already final. The server's dispatcher records outcomes through
+        :meth:`~anatomap.service.jobwriter.JobWriter.finish_nowait` instead, in the job
+        writer's batch commit (the same SQL: :func:`finish_in`)."""
         with self._transaction() as db:
-            cur = db.execute(
-                "UPDATE jobs SET state = ?, finished_at = ?, error = ?, summary = ? "
-                "WHERE id = ? AND state IN ('queued', 'running')",
-                (state, time.time(), error, json.dumps(summary) if summary else None, job_id),
-            )
-            return cur.rowcount == 1
+            return finish_in(db, job_id, state, error=error, summary=summary)
 
     def cancel_queued(self, job_id: str) -> bool:
         with self._transaction() as db:
@@ -268,6 +274,23 @@ class JobStore:
         with self._connect() as db:
             (n,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state = ?", (state,)).fetchone()
         return int(n)
+
+
+def finish_in(
+    db: sqlite3.Connection,
+    job_id: str,
+    state: str,
+    *,
+    error: str | None = None,
+    summary: dict[str, Any] | None = None,
+) -> bool:
+    """:meth:`JobStore.finish`'s update, inside the caller's transaction."""
+    cur = db.execute(
+        "UPDATE jobs SET state = ?, finished_at = ?, error = ?, summary = ? "
+        "WHERE id = ? AND state IN ('queued', 'running')",
+        (state, time.time(), error, json.dumps(summary) if summary else None, job_id),
+    )
+    return cur.rowcount == 1
 
 
 class WalCheckpointer:

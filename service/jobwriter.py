@@ -11,6 +11,13 @@ future resolves. The writer thread takes every submission waiting, and for the b
 3. commits: one WAL fsync (``synchronous=FULL``) for the whole batch;
 4. resolves the futures and wakes the dispatcher.
 
+The dispatcher's outcomes (a job's terminal state, :meth:`JobWriter.finish_nowait`) go
+into the same batches: applied first in the transaction (a finished job no longer
+counts against the queue limit), committed by the same fsync. So an outcome neither
+costs a WAL fsync of its own nor holds the database's write lock through one while
+submissions wait; its terminal event line is fsync'd by the dispatcher before it is
+handed over, as before.
+
 Durability. The committed row, which holds the whole job spec, is the acceptance record:
 a 202 is only sent after the commit that holds it. The event line is written before the
 commit but not fsync'd on its own; a crash that kills the process (``kill -9``) loses
@@ -43,7 +50,7 @@ from typing import Any
 
 from anatomap.service.eventlog import event_line
 from anatomap.service.jobfiles import JobFiles
-from anatomap.service.jobstore import Job, JobStore, QueueFull, queue_full
+from anatomap.service.jobstore import Job, JobStore, QueueFull, finish_in, queue_full
 
 __all__ = ["JobWriter", "WriterStopped"]
 
@@ -63,6 +70,15 @@ class _Submission:
     max_queue: int
     cleanup: Path | None
     future: Future[Job] = field(default_factory=Future)
+
+
+@dataclass
+class _Finish:
+    job_id: str
+    state: str
+    error: str | None
+    summary: dict[str, Any] | None
+    future: Future[bool] = field(default_factory=Future)
 
 
 _STOP = object()
@@ -86,7 +102,7 @@ class JobWriter:
         self.store = store
         self.jobs_dir = jobs_dir
         self.on_accepted = on_accepted
-        self._queue: queue.SimpleQueue[_Submission | object] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[_Submission | _Finish | object] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._closed = False
         self._lock = threading.Lock()
@@ -126,6 +142,25 @@ class JobWriter:
             self._queue.put(sub)
         return sub.future
 
+    def finish_nowait(
+        self,
+        job_id: str,
+        state: str,
+        *,
+        error: str | None = None,
+        summary: dict[str, Any] | None = None,
+    ) -> Future[bool]:
+        """Record a job's terminal state in the next batch commit
+        (:meth:`JobStore.finish`'s update); the future gives whether the row changed (False:
+        already final) once committed. Raises :class:`WriterStopped` once stopped: the
+        caller then records it itself."""
+        item = _Finish(job_id, state, error, summary)
+        with self._lock:
+            if self._closed:
+                raise WriterStopped("the job writer has stopped")
+            self._queue.put(item)
+        return item.future
+
     async def submit(
         self,
         job_id: str,
@@ -146,10 +181,14 @@ class JobWriter:
         stopping = False
         while not stopping:
             batch: list[_Submission] = []
+            finishes: list[_Finish] = []
             item = self._queue.get()
             while True:
                 if item is _STOP:
                     stopping = True
+                elif isinstance(item, _Finish):
+                    if item.future.set_running_or_notify_cancel():
+                        finishes.append(item)
                 else:
                     assert isinstance(item, _Submission)
                     if item.future.set_running_or_notify_cancel():
@@ -160,21 +199,29 @@ class JobWriter:
                     item = self._queue.get_nowait()
                 except queue.Empty:
                     break
-            if batch:
+            if batch or finishes:
                 try:
-                    self._write(batch)
+                    self._write(batch, finishes)
                 except BaseException as exc:  # never leave a caller waiting
-                    log.exception("job writer: batch of %d failed", len(batch))
-                    for sub in batch:
-                        if not sub.future.done():
-                            sub.future.set_exception(exc)
+                    log.exception("job writer: batch of %d failed", len(batch) + len(finishes))
+                    futures: list[Future[Any]] = [s.future for s in batch]
+                    futures += [f.future for f in finishes]
+                    for future in futures:
+                        if not future.done():
+                            future.set_exception(exc)
 
-    def _write(self, batch: list[_Submission]) -> None:
+    def _write(self, batch: list[_Submission], finishes: list[_Finish] | None = None) -> None:
+        finishes = finishes or []
         accepted: list[tuple[_Submission, Job]] = []
         refused: list[tuple[_Submission, BaseException]] = []
         made: list[Path] = []
+        changed: list[bool] = []
         try:
             with self.store.write_transaction() as db:
+                for fin in finishes:
+                    changed.append(
+                        finish_in(db, fin.job_id, fin.state, error=fin.error, summary=fin.summary)
+                    )
                 (queued,) = db.execute(
                     "SELECT COUNT(*) FROM jobs WHERE state = 'queued'"
                 ).fetchone()
@@ -213,6 +260,8 @@ class JobWriter:
             for sub in batch:
                 self._cleanup(sub)
                 sub.future.set_exception(exc)
+            for fin in finishes:
+                fin.future.set_exception(exc)
             return
         self.batches += 1
         self.batched_jobs += len(accepted)
@@ -221,6 +270,8 @@ class JobWriter:
             sub.future.set_exception(error)
         for sub, job in accepted:
             sub.future.set_result(job)
+        for fin, done in zip(finishes, changed, strict=True):
+            fin.future.set_result(done)
         if accepted:
             try:
                 self.on_accepted()
