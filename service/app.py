@@ -9,6 +9,7 @@ the OpenAPI document and the docs page included — requires a bearer token, che
 from __future__ import annotations
 
 import asyncio
+import gc
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -39,6 +40,21 @@ planner from a robot, step by step: `POST /sessions`, then
 `POST /sessions/{id}/observations` with what the probe sensed → the next path segment."""
 
 
+_FROZEN = False
+
+
+def _freeze_startup_objects() -> None:
+    """Move what start-up made (modules, the app, numpy, pydantic schemas) out of the
+    cyclic garbage collector's reach, once per process: a full collection then walks
+    only what requests create, instead of pausing every thread (the event loop and the
+    job writer) for tens of milliseconds."""
+    global _FROZEN
+    if not _FROZEN:
+        _FROZEN = True
+        gc.collect()
+        gc.freeze()
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     settings.ensure_dirs()
@@ -55,6 +71,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await dispatcher.start()  # recovery first: no submission is accepted before it
         writer.start()
         session_host.start()
+        _freeze_startup_objects()
         try:
             yield
         finally:
