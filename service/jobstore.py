@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sqlite3
 import threading
 import time
@@ -123,6 +124,8 @@ class JobStore:
         # by sleeping (up to 100 ms a try), which under load costs far more than a lock.
         self._write_lock = threading.Lock()
         self._local = threading.local()
+        self._sync_lock = threading.Lock()
+        self._wal_fds: dict[int, int] = {}  # WAL inode -> an open descriptor (see sync)
         #: Told after every commit (a :class:`WalCheckpointer`, when one runs).
         self.committed: Callable[[], None] | None = None
         with self._connect() as db:
@@ -150,11 +153,50 @@ class JobStore:
         yield db
 
     @contextmanager
-    def write_transaction(self) -> Iterator[sqlite3.Connection]:
+    def write_transaction(self, *, synced: bool = True) -> Iterator[sqlite3.Connection]:
         """One ``BEGIN IMMEDIATE`` transaction on this thread's connection, committed
-        (durably: ``synchronous=FULL``) when the block ends, rolled back if it raises."""
-        with self._transaction() as db:
+        (durably: ``synchronous=FULL``) when the block ends, rolled back if it raises.
+
+        ``synced=False`` commits without the fsync (``synchronous=NORMAL``): the caller
+        must call :meth:`sync` before it tells anyone about the change. That is the same
+        fsync of the same WAL file, made after the write lock is released, so the next
+        transaction need not wait for it (the job writer's group commit)."""
+        with self._transaction(durable=synced) as db:
             yield db
+
+    def sync(self) -> None:
+        """Make every commit made so far durable: ``fdatasync`` the WAL file, which is
+        what ``synchronous=FULL`` does inside each commit; an ``fdatasync`` started after
+        a commit's ``write`` covers it, whichever connection wrote it. The first time a
+        WAL file is seen (a new inode) its folder is fsync'd as well, as SQLite itself
+        does on its first sync of a new WAL. No WAL file: nothing is pending (a closing
+        connection checkpointed it into the database file and fsync'd that)."""
+        wal = self.path.with_name(self.path.name + "-wal")
+        try:
+            fd = self._wal_fd(wal)
+        except FileNotFoundError:
+            return
+        os.fdatasync(fd)
+
+    def _wal_fd(self, wal: Path) -> int:
+        """An open descriptor of the current WAL file (kept open: a sync may be using it)."""
+        inode = os.stat(wal).st_ino
+        with self._sync_lock:
+            fd = self._wal_fds.get(inode)
+            if fd is not None:
+                return fd
+            fd = os.open(wal, os.O_RDONLY)
+            if os.fstat(fd).st_ino != inode:  # replaced between the stat and the open
+                os.close(fd)
+                raise FileNotFoundError(wal)
+            dir_fd = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dir_fd)  # the new WAL file's name is durable too
+            finally:
+                os.close(dir_fd)
+            self._wal_fds[inode] = fd
+            return fd
+        os.fdatasync(fd)
 
     @contextmanager
     def _transaction(self, *, durable: bool = True) -> Iterator[sqlite3.Connection]:

@@ -8,8 +8,14 @@ future resolves. The writer thread takes every submission waiting, and for the b
    there, so the queue limit (429) is exact whatever else changes the queue;
 2. for each submission the limit admits, creates the job folder, writes its ``queued``
    event line and inserts its row (a refused one writes nothing);
-3. commits: one WAL fsync (``synchronous=FULL``) for the whole batch;
-4. resolves the futures and wakes the dispatcher.
+3. commits, without an fsync inside the commit (``synchronous=NORMAL`` on this
+   connection), and releases the write lock;
+4. hands the batch to one of :data:`SYNC_THREADS` threads, which ``fdatasync`` the WAL
+   file (:meth:`~anatomap.service.jobstore.JobStore.sync`: the fsync ``synchronous=FULL``
+   would have made inside the commit) and only then resolve the batch's futures and
+   wake the dispatcher. Meanwhile this thread already runs the next batch: a submission
+   waits for the transaction ahead of it (a millisecond or so), not for its fsync, and
+   the fsyncs of consecutive batches overlap on the disk.
 
 The dispatcher's outcomes (a job's terminal state, :meth:`JobWriter.finish_nowait`) go
 into the same batches: applied first in the transaction (a finished job no longer
@@ -19,16 +25,20 @@ submissions wait; its terminal event line is fsync'd by the dispatcher before it
 handed over, as before.
 
 Durability. The committed row, which holds the whole job spec, is the acceptance record:
-a 202 is only sent after the commit that holds it. The event line is written before the
-commit but not fsync'd on its own; a crash that kills the process (``kill -9``) loses
-nothing the kernel already has, and after a power cut :func:`anatomap.service.dispatcher.recover`
-writes the ``queued`` line again for any queued job whose log lost it. A crash before
-the commit leaves a folder without a row: recovery removes it (no 202 was sent).
+a 202 is only sent after the commit that holds it, and after an ``fdatasync`` of the
+WAL file that began after that commit (so the row is on disk, as with
+``synchronous=FULL``; a ``kill -9`` loses no committed WAL frame in any case). The
+event line is written before the commit but not fsync'd on its own; a crash that kills
+the process (``kill -9``) loses nothing the kernel already has, and after a power cut
+:func:`anatomap.service.dispatcher.recover` writes the ``queued`` line again for any
+queued job whose log lost it. A crash before the commit, or before its fsync returned,
+leaves at most a folder without a row (recovery removes it) or a queued job whose 202
+was never sent (it runs; the client's retry is a second job).
 
 Why a thread, not the route's own thread: the old path ran each submission in FastAPI's
 thread pool, where 20 concurrent submitters queued for a pool thread and then contended
 for the store's lock and the GIL, and paid one event-line fsync each. Here the route
-never leaves the event loop, and the fsyncs are one per batch.
+never leaves the event loop, and the fsyncs are one per batch, off the writer thread.
 """
 
 from __future__ import annotations
@@ -43,7 +53,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,6 +92,8 @@ class _Finish:
 
 
 _STOP = object()
+#: fsyncs of committed batches that may be in flight at once.
+SYNC_THREADS = 4
 
 
 class JobWriter:
@@ -106,6 +118,8 @@ class JobWriter:
         self._thread: threading.Thread | None = None
         self._closed = False
         self._lock = threading.Lock()
+        #: The fsyncs of committed batches run here, a few at a time (see the docstring).
+        self._syncs = ThreadPoolExecutor(SYNC_THREADS, thread_name_prefix="anatomap-job-sync")
         #: Sizes of the batches written so far (for benchmarks and tests).
         self.batches = 0
         self.batched_jobs = 0
@@ -123,6 +137,7 @@ class JobWriter:
             self._queue.put(_STOP)
         if self._thread is not None:
             self._thread.join()
+        self._syncs.shutdown(wait=True)  # every committed batch synced and answered
 
     def submit_nowait(
         self,
@@ -217,7 +232,7 @@ class JobWriter:
         made: list[Path] = []
         changed: list[bool] = []
         try:
-            with self.store.write_transaction() as db:
+            with self.store.write_transaction(synced=False) as db:
                 for fin in finishes:
                     changed.append(
                         finish_in(db, fin.job_id, fin.state, error=fin.error, summary=fin.summary)
@@ -265,12 +280,31 @@ class JobWriter:
             return
         self.batches += 1
         self.batched_jobs += len(accepted)
-        for sub, error in refused:
+        for sub, error in refused:  # nothing of theirs was written: answer at once
             self._cleanup(sub)
             sub.future.set_exception(error)
+        if accepted or finishes:
+            # The fsync, off this thread: the next batch's transaction need not wait.
+            finished = list(zip(finishes, changed, strict=True))
+            self._syncs.submit(self._sync_then_answer, accepted, finished)
+
+    def _sync_then_answer(
+        self, accepted: list[tuple[_Submission, Job]], finished: list[tuple[_Finish, bool]]
+    ) -> None:
+        """Make the batch durable (:meth:`JobStore.sync`), then resolve its futures and
+        wake the dispatcher: no 202 before the fsync that holds its row returned."""
+        try:
+            self.store.sync()
+        except BaseException as exc:
+            log.exception("job writer: fsync of a committed batch failed")
+            for sub, _ in accepted:
+                sub.future.set_exception(exc)
+            for fin, _ in finished:
+                fin.future.set_exception(exc)
+            return
         for sub, job in accepted:
             sub.future.set_result(job)
-        for fin, done in zip(finishes, changed, strict=True):
+        for fin, done in finished:
             fin.future.set_result(done)
         if accepted:
             try:

@@ -125,12 +125,12 @@ def test_commit_error_fails_the_whole_batch_with_nothing_left(tmp_path) -> None:
     ids = [store.new_id() for _ in range(3)]
     futures = [writer.submit_nowait(i, "sense", {}, max_queue=10) for i in ids]
 
-    def failing_commit():  # type: ignore[no-untyped-def]
+    def failing_commit(**kw):  # type: ignore[no-untyped-def]
         from contextlib import contextmanager
 
         @contextmanager
         def cm():  # type: ignore[no-untyped-def]
-            with original() as db:
+            with original(**kw) as db:
                 yield db
                 raise sqlite3.OperationalError("disk I/O error")  # the commit failed
 
