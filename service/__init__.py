@@ -13,8 +13,8 @@ How a job travels
    (404 / 422) on the event loop and hands it to the job writer
    (:mod:`anatomap.service.jobwriter`, one thread), which for every submission waiting
    checks the queue limit (429), writes ``queued`` to ``<data>/jobs/<id>/events.jsonl``
-   and inserts the row, all in one SQLite commit (WAL, ``synchronous=FULL``); only then
-   the 202.
+   and inserts the row, all in one SQLite commit for the batch; only once an ``fdatasync``
+   of the WAL file that began after that commit has returned, the 202.
 2. The dispatcher (one asyncio task) claims queued jobs, at most ``workers`` at a time,
    appends ``running`` and submits :func:`anatomap.service.worker.run_job` to a process pool
    (spawned workers that die with the server) or to a Dask cluster
@@ -24,9 +24,10 @@ How a job travels
    length published; neither is fsync'd per iteration — a crashed job's next attempt
    supersedes them — only the finished log and the terminal state are), and polls the
    ``cancel`` flag and its attempt number.
-4. The outcome comes back to the dispatcher, which appends the terminal state event and
-   then records it in SQLite. ``GET /jobs/{id}/events`` tails the event log (ids are line
-   numbers, so ``Last-Event-ID`` resumes and finished jobs replay).
+4. The outcome comes back to the dispatcher, which appends the terminal state event
+   (fsync'd) and then records it in SQLite, in the job writer's next batch commit.
+   ``GET /jobs/{id}/events`` tails the event log (ids are line numbers, so
+   ``Last-Event-ID`` resumes and finished jobs replay).
 
 Durability: on start-up :func:`anatomap.service.dispatcher.recover` repairs torn event-log lines and
 settles every job the database still calls ``running``: its log's terminal event wins; else

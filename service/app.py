@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -40,19 +41,32 @@ planner from a robot, step by step: `POST /sessions`, then
 `POST /sessions/{id}/observations` with what the probe sensed → the next path segment."""
 
 
-_FROZEN = False
+#: The interpreter's thread switch interval in the server (Python's default: 5 ms).
+SWITCH_INTERVAL_S = 0.0005
+_TUNED = False
 
 
-def _freeze_startup_objects() -> None:
-    """Move what start-up made (modules, the app, numpy, pydantic schemas) out of the
-    cyclic garbage collector's reach, once per process: a full collection then walks
-    only what requests create, instead of pausing every thread (the event loop and the
-    job writer) for tens of milliseconds."""
-    global _FROZEN
-    if not _FROZEN:
-        _FROZEN = True
-        gc.collect()
-        gc.freeze()
+def _tune_process() -> None:
+    """Once per process, after start-up (these are process-wide settings):
+
+    * **GIL hand-over.** The job writer's thread and its fsync threads do a few system
+      calls per batch, each of which releases the GIL; with the default 5 ms switch
+      interval, each re-acquisition can wait up to 5 ms behind the busy event loop, and
+      a batch waits for several. At 0.5 ms the hand-overs are ten times shorter
+      (measured: job-writer queue wait p99 22-42 ms -> 12-14 ms; submit p99 median of
+      four interleaved runs 49 -> 40 ms, see docs/results/load_benchmark.txt).
+    * **Start-up objects frozen** out of the cyclic garbage collector (modules, the
+      app, numpy, pydantic schemas): a full collection then walks only what requests
+      create, instead of pausing every thread: without it one run of the load benchmark
+      had a 52 ms full collection in the middle of its submissions, with it none.
+    """
+    global _TUNED
+    if _TUNED:
+        return
+    _TUNED = True
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    gc.collect()
+    gc.freeze()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -71,7 +85,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await dispatcher.start()  # recovery first: no submission is accepted before it
         writer.start()
         session_host.start()
-        _freeze_startup_objects()
+        _tune_process()
         try:
             yield
         finally:

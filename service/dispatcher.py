@@ -1,6 +1,6 @@
 """The dispatcher: moves queued jobs onto a bounded executor and records how they end.
 
-It runs as one asyncio task in the server. Every blocking step (SQLite, fsync'd event
+It runs as one asyncio task in the server. Every blocking step (SQLite, event-log
 appends) goes through :func:`asyncio.to_thread`; the jobs themselves run in worker
 processes (:func:`anatomap.service.worker.run_job`) on a ``concurrent.futures.Executor``: a local
 :class:`~anatomap.service.pool.LocalPool` (``settings.workers`` processes, each of which
@@ -8,10 +8,14 @@ can be stopped on cancel or timeout and replaced) or, when ``settings.scheduler`
 set, a Dask cluster's executor. At most ``settings.workers`` jobs are in flight either
 way.
 
-Durability. A state change is appended to the job's event log *before* the database
-records it; :func:`recover` (at start-up) reconciles the two, so a crash between them
-loses nothing: a running job whose log already ends in a terminal event takes that
-state; otherwise it is re-queued (up to ``max_attempts`` runs) or failed with the reason.
+Durability. A terminal state is appended to the job's event log (fsync'd) *before* the
+database records it, in the job writer's next batch commit
+(:meth:`~anatomap.service.jobwriter.JobWriter.finish_nowait`); :func:`recover` (at
+start-up) reconciles the two, so a crash between them loses nothing: a running job whose
+log already ends in a terminal event takes that state; otherwise it is re-queued (up to
+``max_attempts`` runs) or failed with the reason. The claim (``queued`` → ``running``)
+and its ``running`` line are not fsync'd on their own: a power cut that undoes them
+leaves the job queued, to run again (:meth:`~anatomap.service.jobstore.JobStore.claim_next`).
 """
 
 from __future__ import annotations

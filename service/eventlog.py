@@ -6,10 +6,13 @@ coordinate: ``O_APPEND`` writes of one line are atomic on a local filesystem. A 
 only an event once its ``\\n`` is on disk; a torn last line (a crash mid-write) is
 ignored by readers and cut off by :func:`repair`.
 
-One line is not fsync'd on its own: a new job's first ``queued`` line, written by
-:mod:`anatomap.service.jobwriter` just before the database commit that accepts the job
-(that row is the acceptance record; recovery writes the line again if a power cut
-lost it).
+Lines not fsync'd on their own (``durable=False``): a new job's first ``queued`` line,
+written by :mod:`anatomap.service.jobwriter` just before the database commit that
+accepts the job (that row is the acceptance record; recovery writes the line again if
+a power cut lost it); the ``running`` line the dispatcher appends after a claim (after
+a power cut the job simply runs again, see :meth:`~anatomap.service.jobstore.JobStore.claim_next`);
+and a running job's progress lines. Terminal states are always fsync'd, before the
+database records them.
 """
 
 from __future__ import annotations

@@ -5,11 +5,13 @@ submissions against a real server."""
 from __future__ import annotations
 
 import asyncio
+import os
 import sqlite3
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -17,7 +19,7 @@ import pytest
 from anatomap.service.dispatcher import recover
 from anatomap.service.eventlog import read_events
 from anatomap.service.jobfiles import JobFiles
-from anatomap.service.jobstore import JobStore, QueueFull
+from anatomap.service.jobstore import BACKSTOP_PAGES, JobStore, QueueFull, WalCheckpointer
 from anatomap.service.jobwriter import JobWriter, WriterStopped
 from anatomap.service.settings import Settings
 from anatomap.service.testing import TINY_CONFIG, Server, wait_state
@@ -265,3 +267,127 @@ def test_kill9_during_a_burst_of_submissions_loses_no_accepted_job(make_server) 
         last = accepted[-1]
         assert c.delete(f"/jobs/{last}").status_code in (200, 202, 409)
         assert wait_state(c, last, {"cancelled", "succeeded", "failed"}, timeout_s=60)
+
+
+def test_no_answer_before_the_wal_fsync_that_holds_its_row(tmp_path) -> None:
+    """The batch commits without an fsync of its own; its futures resolve (the 202) only
+    after an fsync of the WAL file that began once the rows were committed."""
+    writer, store, _, wakes = _writer(tmp_path)
+    gate = threading.Event()
+    committed_at_sync: list[set[str]] = []
+    original = store.sync
+
+    def gated_sync() -> None:
+        committed_at_sync.append({j.id for j in store.list(state="queued")})
+        assert gate.wait(30)
+        original()
+
+    store.sync = gated_sync  # type: ignore[method-assign]
+    ids = [store.new_id() for _ in range(4)]
+    futures = [writer.submit_nowait(i, "sense", {}, max_queue=10) for i in ids]
+    writer.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not committed_at_sync and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        # committed (visible to any connection), but not answered and no worker woken
+        assert store.count("queued") == 4
+        assert not any(f.done() for f in futures) and wakes == []
+        gate.set()
+        assert [f.result(30).id for f in futures] == ids
+    finally:
+        gate.set()
+        writer.stop()
+    assert set(ids) <= set().union(*committed_at_sync) and wakes == [1]
+
+
+def test_store_sync_fdatasyncs_the_wal_and_its_folder_once(tmp_path, monkeypatch) -> None:
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    with store.write_transaction(synced=False) as db:
+        db.execute(
+            "INSERT INTO jobs (id, kind, state, params, created_at) "
+            "VALUES ('a', 's', 'queued', '{}', 0)"
+        )
+    calls: list[tuple[str, str]] = []
+    real_fsync, real_fdatasync = os.fsync, os.fdatasync
+
+    def record(name: str, real: Any) -> Any:
+        def call(fd: int) -> None:
+            calls.append((name, os.readlink(f"/proc/self/fd/{fd}")))
+            real(fd)
+
+        return call
+
+    monkeypatch.setattr(os, "fsync", record("fsync", real_fsync))
+    monkeypatch.setattr(os, "fdatasync", record("fdatasync", real_fdatasync))
+    store.sync()
+    store.sync()
+    wal = str(store.path) + "-wal"
+    assert calls == [("fsync", str(tmp_path)), ("fdatasync", wal), ("fdatasync", wal)]
+    # the connections: acceptances FULL, the relaxed one NORMAL, auto-checkpoint a backstop
+    with store._connect() as full, store._connect(durable=False) as relaxed:
+        assert full.execute("PRAGMA synchronous").fetchone()[0] == 2
+        assert relaxed.execute("PRAGMA synchronous").fetchone()[0] == 1
+        assert full.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == BACKSTOP_PAGES
+
+
+def test_outcomes_are_committed_in_the_writers_batches(tmp_path) -> None:
+    writer, store, _, _ = _writer(tmp_path)
+    writer.start()
+    try:
+        job = writer.submit_nowait(store.new_id(), "sense", {}, max_queue=1).result(30)
+        claimed = store.claim_next()
+        assert claimed is not None and claimed.id == job.id and claimed.attempts == 1
+        done = writer.finish_nowait(job.id, "succeeded", summary={"n": 1}).result(30)
+        assert done is True
+        assert writer.finish_nowait(job.id, "failed", error="late").result(30) is False
+        # the finished job frees its place in the queue within the same kind of batch
+        writer.submit_nowait(store.new_id(), "sense", {}, max_queue=1).result(30)
+    finally:
+        writer.stop()
+    final = store.get(job.id)
+    assert final is not None and final.state == "succeeded" and final.summary == {"n": 1}
+    with pytest.raises(WriterStopped):
+        writer.finish_nowait(job.id, "failed")
+
+
+def _bursts(store: JobStore, after_burst: Any) -> None:
+    params = {"config": "x" * 2000}
+    for _burst in range(15):
+        for _ in range(20):
+            job_id = store.new_id()
+            store.create(job_id, "sense", params, max_queue=10**6)
+            store.claim_next()
+            store.finish(job_id, "succeeded")
+        after_burst()
+
+
+def test_checkpointer_keeps_the_wal_short(tmp_path) -> None:
+    """Checkpoints run off the commits (PASSIVE, own connection), and once one has copied
+    everything the WAL starts over: its file stays at the size of a burst or two, where
+    SQLite's own threshold (BACKSTOP_PAGES) alone lets it grow with every commit."""
+    alone = JobStore(tmp_path / "alone" / "jobs.sqlite3")
+    _bursts(alone, lambda: None)
+    grown = (tmp_path / "alone" / "jobs.sqlite3-wal").stat().st_size
+
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    checkpointer = WalCheckpointer(store, delay_s=0.01)
+    checkpointer.start()
+
+    def wait_for_checkpoint() -> None:
+        before = checkpointer.checkpoints
+        deadline = time.monotonic() + 10
+        while checkpointer.checkpoints < before + 1 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert checkpointer.checkpoints > before
+        time.sleep(0.05)  # a checkpoint the last commits woke
+
+    try:
+        _bursts(store, wait_for_checkpoint)
+    finally:
+        checkpointer.stop()
+    assert store.committed is None  # stopped: commits no longer wake it
+    short = (tmp_path / "jobs.sqlite3-wal").stat().st_size
+    assert short < grown / 4, (short, grown)
+    assert store.count("succeeded") == alone.count("succeeded") == 300
