@@ -106,8 +106,8 @@ class JobWriter:
     jobs_dir : Path
         Where job folders go (``<jobs_dir>/<job id>/``).
     on_accepted : callable
-        Called (from the writer thread) after a batch with accepted jobs has committed:
-        the dispatcher's ``wake``.
+        Called (from a sync thread) once a batch with accepted jobs is committed and
+        fsync'd: the dispatcher's ``wake``.
     """
 
     def __init__(self, store: JobStore, jobs_dir: Path, on_accepted: Callable[[], None]) -> None:
@@ -167,7 +167,7 @@ class JobWriter:
     ) -> Future[bool]:
         """Record a job's terminal state in the next batch commit
         (:meth:`JobStore.finish`'s update); the future gives whether the row changed (False:
-        already final) once committed. Raises :class:`WriterStopped` once stopped: the
+        already final) once committed and fsync'd. Raises :class:`WriterStopped` once stopped: the
         caller then records it itself."""
         item = _Finish(job_id, state, error, summary)
         with self._lock:
