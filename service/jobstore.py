@@ -1,27 +1,31 @@
 """The job database: one SQLite table, WAL mode, every change that a client is answered
-about committed durably before the answer (``synchronous=FULL``), so a job answered with
-202 survives a crash and a power cut.
+about durable before the answer (``synchronous=FULL``, or a commit followed by
+:meth:`JobStore.sync`), so a job answered with 202 survives a crash and a power cut.
 
 States: ``queued`` → ``running`` → ``succeeded`` | ``failed`` | ``cancelled``; a queued job
 can be cancelled directly; a running job interrupted by a crash goes back to ``queued``
 (up to ``max_attempts`` runs) or to ``failed`` with the reason.
 
-Two costs are kept off the commits that accept jobs:
+Three costs are kept off the commits that accept jobs:
 
 * **Checkpoints.** SQLite's auto-checkpoint runs inside whichever commit crosses its
   threshold (copying the WAL into the database file and fsyncing both). Here a
   :class:`WalCheckpointer` thread checkpoints (``PASSIVE``: it never blocks a writer) from
   its own connection shortly after commits, which keeps the WAL short, so the next
   commits overwrite WAL blocks that already exist instead of growing the file (an
-  ``fdatasync`` that grows a file waits for a filesystem journal commit). The
+  ``fdatasync`` that changes a file's size also has to commit its metadata). The
   connections keep an auto-checkpoint at :data:`BACKSTOP_PAGES` only as a bound, should
   the thread fall behind (readers holding old snapshots) or not run.
 * **The ``running`` transition** (:meth:`JobStore.claim_next`) commits on a second
   connection with ``synchronous=NORMAL``: no fsync of its own. A ``kill -9`` loses no
   committed WAL frame whatever the setting (the kernel has it); only a power cut before
   the next durable commit (which fsyncs the WAL file, these frames with it) can undo it,
-  and then the job is simply queued again and runs as that attempt again. Acceptances,
-  terminal states, cancels and re-queues stay ``synchronous=FULL``.
+  and then the job is simply queued again and runs as that attempt again. Cancels and
+  re-queues stay ``synchronous=FULL``.
+* **The fsync inside the commit.** The job writer (acceptances, terminal states)
+  commits with ``write_transaction(synced=False)`` and then calls :meth:`JobStore.sync`
+  outside the write lock, before it answers: the same ``fdatasync`` of the WAL file, but
+  the next transaction need not wait for it.
 """
 
 from __future__ import annotations
