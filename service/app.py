@@ -9,6 +9,8 @@ the OpenAPI document and the docs page included — requires a bearer token, che
 from __future__ import annotations
 
 import asyncio
+import gc
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -22,7 +24,7 @@ from anatomap.service.deps import require_token
 from anatomap.service.dispatcher import Dispatcher
 from anatomap.service.errors import install_error_handlers
 from anatomap.service.guard import RequestGuard
-from anatomap.service.jobstore import JobStore
+from anatomap.service.jobstore import JobStore, WalCheckpointer
 from anatomap.service.jobwriter import JobWriter
 from anatomap.service.routers import health, jobs, scenarios, sessions
 from anatomap.service.sessions_host import SessionHost
@@ -39,25 +41,58 @@ planner from a robot, step by step: `POST /sessions`, then
 `POST /sessions/{id}/observations` with what the probe sensed → the next path segment."""
 
 
+#: The interpreter's thread switch interval in the server (Python's default: 5 ms).
+SWITCH_INTERVAL_S = 0.0005
+_TUNED = False
+
+
+def _tune_process() -> None:
+    """Once per process, after start-up (these are process-wide settings):
+
+    * **GIL hand-over.** The job writer's thread and its fsync threads do a few system
+      calls per batch, each of which releases the GIL; with the default 5 ms switch
+      interval, each re-acquisition can wait up to 5 ms behind the busy event loop, and
+      a batch waits for several. At 0.5 ms the hand-overs are ten times shorter
+      (measured: job-writer queue wait p99 22-42 ms -> 12-14 ms; submit p99 median of
+      four interleaved runs 49 -> 40 ms, see docs/results/load_benchmark.txt).
+    * **Start-up objects frozen** out of the cyclic garbage collector (modules, the
+      app, numpy, pydantic schemas): a full collection then walks only what requests
+      create, instead of pausing every thread: without it one run of the load benchmark
+      had a 52 ms full collection in the middle of its submissions, with it none.
+    """
+    global _TUNED
+    if _TUNED:
+        return
+    _TUNED = True
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    gc.collect()
+    gc.freeze()
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     settings.ensure_dirs()
     store = JobStore(settings.database)
+    checkpointer = WalCheckpointer(store)
     dispatcher = Dispatcher(settings, store)
     writer = JobWriter(store, settings.jobs_dir, dispatcher.wake)
+    dispatcher.writer = writer  # job outcomes are committed in the writer's batches
     session_host = SessionHost(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        checkpointer.start()  # WAL checkpoints off the commits (see jobstore)
         await dispatcher.start()  # recovery first: no submission is accepted before it
         writer.start()
         session_host.start()
+        _tune_process()
         try:
             yield
         finally:
             await asyncio.to_thread(writer.stop)  # what was handed over is written
             await dispatcher.stop()  # then: running jobs are re-queued as before
             await asyncio.to_thread(session_host.stop)
+            await asyncio.to_thread(checkpointer.stop)
 
     app = FastAPI(
         title="anatomap",
@@ -73,6 +108,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.job_store = store
     app.state.dispatcher = dispatcher
     app.state.job_writer = writer
+    app.state.wal_checkpointer = checkpointer
     app.state.session_host = session_host
     install_error_handlers(app)
     app.add_middleware(ServerTiming)

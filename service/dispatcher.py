@@ -1,6 +1,6 @@
 """The dispatcher: moves queued jobs onto a bounded executor and records how they end.
 
-It runs as one asyncio task in the server. Every blocking step (SQLite, fsync'd event
+It runs as one asyncio task in the server. Every blocking step (SQLite, event-log
 appends) goes through :func:`asyncio.to_thread`; the jobs themselves run in worker
 processes (:func:`anatomap.service.worker.run_job`) on a ``concurrent.futures.Executor``: a local
 :class:`~anatomap.service.pool.LocalPool` (``settings.workers`` processes, each of which
@@ -8,10 +8,14 @@ can be stopped on cancel or timeout and replaced) or, when ``settings.scheduler`
 set, a Dask cluster's executor. At most ``settings.workers`` jobs are in flight either
 way.
 
-Durability. A state change is appended to the job's event log *before* the database
-records it; :func:`recover` (at start-up) reconciles the two, so a crash between them
-loses nothing: a running job whose log already ends in a terminal event takes that
-state; otherwise it is re-queued (up to ``max_attempts`` runs) or failed with the reason.
+Durability. A terminal state is appended to the job's event log (fsync'd) *before* the
+database records it, in the job writer's next batch commit
+(:meth:`~anatomap.service.jobwriter.JobWriter.finish_nowait`); :func:`recover` (at
+start-up) reconciles the two, so a crash between them loses nothing: a running job whose
+log already ends in a terminal event takes that state; otherwise it is re-queued (up to
+``max_attempts`` runs) or failed with the reason. The claim (``queued`` → ``running``)
+and its ``running`` line are not fsync'd on their own: a power cut that undoes them
+leaves the job queued, to run again (:meth:`~anatomap.service.jobstore.JobStore.claim_next`).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from typing import Any
 from anatomap.service.eventlog import append_event, is_terminal, read_events, repair
 from anatomap.service.jobfiles import JOB_ID_PATTERN, JobFiles
 from anatomap.service.jobstore import Job, JobStore
+from anatomap.service.jobwriter import JobWriter, WriterStopped
 from anatomap.service.pool import LocalPool
 from anatomap.service.settings import Settings
 from anatomap.service.worker import log_internal_error, run_job
@@ -113,8 +118,11 @@ def _record(
     state: str,
     error: str | None,
     summary: dict[str, Any] | None = None,
+    writer: JobWriter | None = None,
 ) -> None:
-    """Append the terminal event, then record it in the database (in that order)."""
+    """Append the terminal event (fsync'd), then record it in the database (in that
+    order): in the job writer's next batch commit when ``writer`` is given (the server),
+    else in a commit of its own (recovery at start-up, before the writer runs)."""
     files = JobFiles.of(settings.jobs_dir, job.id)
     event: dict[str, Any] = {"type": "state", "state": state, "attempt": job.attempts}
     if error:
@@ -122,6 +130,12 @@ def _record(
     if summary:
         event["summary"] = summary
     append_event(files.events, event)
+    if writer is not None:
+        try:
+            writer.finish_nowait(job.id, state, error=error, summary=summary).result()
+            return
+        except WriterStopped:
+            pass  # shutting down: record it directly
     store.finish(job.id, state, error=error, summary=summary)
 
 
@@ -141,6 +155,8 @@ class Dispatcher:
         self._task: asyncio.Task[None] | None = None
         self._loop_ref: asyncio.AbstractEventLoop | None = None
         self._stopping = False
+        #: The job writer, once the app has made it: outcomes are committed in its batches.
+        self.writer: JobWriter | None = None
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -222,8 +238,12 @@ class Dispatcher:
         def prepare() -> None:
             files.dir.mkdir(parents=True, exist_ok=True)
             files.attempt_file.write_text(str(job.attempts))
+            # Not fsync'd: like the claim it follows (JobStore.claim_next), losing it
+            # to a power cut only means the job runs again; the terminal line is.
             append_event(
-                files.events, {"type": "state", "state": "running", "attempt": job.attempts}
+                files.events,
+                {"type": "state", "state": "running", "attempt": job.attempts},
+                durable=False,
             )
 
         try:
@@ -288,6 +308,7 @@ class Dispatcher:
                 outcome["state"],
                 outcome.get("error"),
                 outcome.get("summary"),
+                self.writer,
             )
         except Exception:
             log.exception("could not record the outcome of job %s", job.id)
