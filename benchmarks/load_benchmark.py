@@ -163,6 +163,13 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--max-queue", type=int, default=64)
     parser.add_argument("--client-nice", type=int, default=0)
+    parser.add_argument(
+        "--samples-out",
+        type=Path,
+        default=None,
+        help="append this run's server-side submit times (ms, one JSON list per line) to "
+        "this file, so several runs' samples can be pooled",
+    )
     args = parser.parse_args()
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="anatomap-load-") as tmp:
@@ -187,6 +194,9 @@ def main() -> int:
         finally:
             server.stop()
     load_before = os.getloadavg()
+    if args.samples_out is not None:
+        with args.samples_out.open("a") as f:
+            f.write(json.dumps(stats.server_ms) + "\n")
     summary: dict[str, Any] = {
         "clients": args.clients,
         "jobs": args.jobs,
