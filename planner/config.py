@@ -473,6 +473,16 @@ class GainLesionConfig(GainLookaheadConfig):
         "can be seen, before the probe leaves it behind; 0: off.",
     )
 
+    @field_validator("weight")
+    @classmethod
+    def _mass_only(cls, weight: str) -> str:
+        if weight != "mass":
+            raise ValueError(
+                "gain-lesion values the occupancy mass of unsensed tissue; 'ei' is a "
+                "variant of gain-rate only"
+            )
+        return weight
+
 
 class MethodsConfig(_Section):
     """Tunables of the planners that have their own (section name = method name with

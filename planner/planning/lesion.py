@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 from anatomap.planner.config import EpisodeConfig, GainLesionConfig
 from anatomap.planner.mapping.information import calibrate
 from anatomap.planner.planning.base import PlanContext
-from anatomap.planner.planning.informed import GainLookahead
+from anatomap.planner.planning.informed import GainLookahead, hideable_weights
 from anatomap.planner.sensing.world import SensingGeometry
 from anatomap.planner.stopping import dilate_points, hideable_points
 
@@ -89,7 +89,10 @@ class GainLesion(GainLookahead):
         mu[near] = np.maximum(mu[near], s.evidence_probability)
         if s.visibility_exponent > 0:
             mu *= self._scarcity(ctx.geometry)
-        return np.where(ctx.observed, 0.0, mu * vq)
+        w = np.where(ctx.observed, 0.0, mu * vq)
+        if s.hideable:  # as gain-lookahead's option: only tissue that can hide a tumor
+            return hideable_weights(ctx, w, s.evidence, s.base_rate)
+        return w
 
     def _scarcity(self, geometry: SensingGeometry) -> NDArray[np.float64]:
         """(median cone count / cone count)^a per lattice point (cached per geometry)."""

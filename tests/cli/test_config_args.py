@@ -90,7 +90,7 @@ def test_set_changes_only_its_field_and_applies_in_order() -> None:
         # unknown paths name them and list what is allowed
         ("mapp.hinges=9,9,6", "unknown config section 'mapp'; allowed: sensor, map, planner"),
         ("lam=1", "unknown config section 'lam'"),
-        ("map.hinge=9,9,6", "unknown key 'hinge' in map; allowed: hinges, hinge_layout, length_scale_factor"),
+        ("map.hinge=9,9,6", "unknown key 'hinge' in map; allowed: hinges, hinge_layout"),
         ("methods.gain_rat.replan_mm=1", "unknown key 'gain_rat' in methods; allowed: oracle"),
         ("methods.gain_rate.replan=1", "unknown key 'replan' in methods.gain_rate; allowed: repl"),
         ("methods.gain_rate=1", "methods.gain_rate is a section; set one of its keys: replan_mm"),

@@ -2,6 +2,7 @@
 visibility and lesion weights; the isotropic hinge layout."""
 
 import numpy as np
+import pytest
 
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.episode import run_episode
@@ -149,3 +150,25 @@ def test_floor_values_unsensed_tissue_at_least_at_the_base_rate():
     free = ~observed & (occ < 0.5)
     np.testing.assert_allclose(w_h[free & h], rho * vq)
     np.testing.assert_allclose(w_h[free & ~h], w_off[free & ~h])
+
+
+def test_gain_lesion_settings_it_cannot_honour_are_refused():
+    from anatomap.planner.errors import ConfigError
+
+    with pytest.raises((ConfigError, ValueError), match="occupancy mass"):
+        EpisodeConfig().replace(methods={"gain_lesion": {"weight": "ei"}})
+
+
+def test_gain_lesion_hideable_option_masks_like_gain_lookahead():
+    from anatomap.planner.planning.informed import hideable_weights
+
+    cfg = tiny_config().replace(methods={"gain_lesion": {"hideable": True, "floor": "off"}})
+    world = World(tiny_scenario(), cfg)
+    q = len(world.query_points_mm)
+    observed = np.zeros(q, bool)
+    observed[::2] = True  # thin gaps everywhere: little can hide
+    ctx = _ctx(world, cfg, observed=observed, positive=np.zeros(q, bool))
+    plain = GainLesion(tiny_config().replace(methods={"gain_lesion": {"floor": "off"}}))
+    s = cfg.methods.gain_lesion
+    expected = hideable_weights(ctx, plain.weights(ctx), s.evidence, s.base_rate)
+    np.testing.assert_array_equal(GainLesion(cfg).weights(ctx), expected)
