@@ -142,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         write_json_atomic,
     )
     from anatomap.planner.evaluation.report import format_summary
+    from anatomap.planner.evaluation.stats import has_setting
     from anatomap.planner.scenario import list_scenarios, scenario_dir
 
     config = config_from_args(args)
@@ -239,8 +240,15 @@ def run(args: argparse.Namespace) -> int:
             doc, baseline, args.tolerance, name=f"--baseline {args.baseline}"
         )
         print(f"regression gate against {args.baseline} (tolerance {args.tolerance:g}):")
+        base_config = baseline.get("config", {})
+        added = []
         for key, old, new in gate.config_differences:
-            print(f"  config differs: {key}: baseline {old!r}, now {new!r}")
+            if old is None and not has_setting(base_config, key):
+                added.append(key)  # a setting the baseline predates, at its value here
+            else:
+                print(f"  config differs: {key}: baseline {old!r}, now {new!r}")
+        if added:
+            print(f"  settings added since the baseline ({len(added)}): {', '.join(added)}")
         for line in gate.lines:
             print("  " + line)
         if not gate.ok:

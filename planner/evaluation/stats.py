@@ -46,6 +46,7 @@ __all__ = [
     "bootstrap_ci",
     "compare_runs",
     "config_differences",
+    "has_setting",
     "index_trials",
     "mean_ci",
     "paired_stats",
@@ -283,6 +284,19 @@ def config_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[tuple
         if va != vb:
             out.append((k, va, vb))
     return out
+
+
+def has_setting(config: Mapping[str, Any], key: str) -> bool:
+    """Whether a results.json ``config`` section holds the dotted ``key`` of
+    :func:`config_differences` (False for a setting added since it was written)."""
+    if key == "scenarios(ids)":
+        return True
+    node: Any = config
+    for part in key.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return False
+        node = node[part]
+    return True
 
 
 def compare_runs(

@@ -198,3 +198,14 @@ def test_config_differences_read_a_missing_setting_as_unset() -> None:
     assert config_differences(a, b) == []
     c = {"episode": {"prior": {"source": "none", "negative_rate": 0.1}}}
     assert config_differences(a, c) == [("episode.prior.negative_rate", None, 0.1)]
+
+
+def test_has_setting_tells_a_setting_the_config_predates() -> None:
+    from anatomap.planner.evaluation.stats import has_setting
+
+    cfg = {"episode": {"map": {"hinges": [17, 17, 12], "prior": None}}}
+    assert has_setting(cfg, "episode.map.hinges")
+    assert has_setting(cfg, "episode.map.prior")  # present, explicitly unset
+    assert not has_setting(cfg, "episode.map.hinge_layout")
+    assert not has_setting(cfg, "episode.methods.gain_lesion.floor")
+    assert has_setting(cfg, "scenarios(ids)")
