@@ -251,7 +251,8 @@ class MapConfig(_Section):
         given = (int(self.hinges[0]), int(self.hinges[1]), int(self.hinges[2]))
         if self.hinge_layout == "as-given":
             return given
-        ext = [max(float(e), 1e-9) for e in extent_mm]
+        # Non-finite or non-positive extents (never a valid box) count as degenerate axes.
+        ext = [min(float(e), 1e9) if math.isfinite(float(e)) and e > 0 else 1e-9 for e in extent_mm]
         total = math.prod(given)
         s = (math.prod(ext) / total) ** (1.0 / 3.0) * 0.8  # starts below the answer
         while True:

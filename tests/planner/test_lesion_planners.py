@@ -119,6 +119,9 @@ def test_isotropic_hinge_layout_keeps_the_count_and_evens_the_spacing():
     # A degenerate box still gets 2..64 per axis.
     tiny = hinge_shape(lo, np.array([1000.0, 1.0, 1.0]), iso)
     assert all(2 <= n <= 64 for n in tiny) and np.prod(tiny) <= 17 * 17 * 12
+    for odd in ([np.nan, 1.0, 1.0], [np.inf, 1e300, -5.0]):  # the work estimate's inputs
+        shape = iso.lattice_shape(tuple(odd))
+        assert all(2 <= n <= 64 for n in shape) and np.prod(shape) <= 17 * 17 * 12
 
 
 def test_floor_values_unsensed_tissue_at_least_at_the_base_rate():
