@@ -173,6 +173,12 @@ class WorkEstimate:
         }
 
 
+def _ball_cells(r_cells: float) -> float:
+    """Lattice cells a structuring ball of radius ``r_cells`` spans (its bounding
+    estimate, saturating at ``inf``)."""
+    return _mul(4.0 / 3.0 * math.pi, r_cells + 1.0, r_cells + 1.0, r_cells + 1.0)
+
+
 def _replan(config: EpisodeConfig, method: str) -> tuple[float, str]:
     """The replanning distance ``method`` executes per iteration, and its field."""
     name = _REPLAN_FIELD.get(method)
@@ -204,7 +210,7 @@ def estimate_work(config: EpisodeConfig, size: ScenarioSize, method: str = "ours
     k_cone = min(q, _mul(min(cone_mm3, box_mm3), 1.0 / cell_mm3))
     c = min(depth, (depth * depth + min(radius, 1e150) ** 2) / (2 * depth))
     ball_r = max(c, math.hypot(depth - c, min(radius, 1e150)))
-    ball_cells = _mul(4.0 / 3.0 * math.pi, *([ball_r / lat + 1.0] * 3))
+    ball_cells = _ball_cells(ball_r / lat)
     sensor_fields = ("sensor.half_angle_deg", "sensor.depth_mm", "map.lattice_mm")
 
     terms: list[Term] = []
@@ -296,8 +302,7 @@ def estimate_work(config: EpisodeConfig, size: ScenarioSize, method: str = "ours
     )
 
     # Hideable tissue: erosion and dilation of the lattice box by a ball, every iteration.
-    r_cells = config.stop.min_tumor_radius_mm / lat
-    ball = _mul(4.0 / 3.0 * math.pi, r_cells + 1.0, r_cells + 1.0, r_cells + 1.0)
+    ball = _ball_cells(config.stop.min_tumor_radius_mm / lat)
     # scipy's binary erosion keeps offsets per structure element and border case: about
     # 17 · B² bytes (measured: a 4169-cell ball 0.29 GB, a 14147-cell ball 3.2 GB).
     terms.append(
@@ -312,8 +317,7 @@ def estimate_work(config: EpisodeConfig, size: ScenarioSize, method: str = "ours
 
     # gain-lesion: the dilation of its tumor readings by the evidence ball, every iteration.
     if method == "gain-lesion":
-        r_ev = config.methods.gain_lesion.evidence_radius_mm / lat
-        ev_ball = _mul(4.0 / 3.0 * math.pi, r_ev + 1.0, r_ev + 1.0, r_ev + 1.0)
+        ev_ball = _ball_cells(config.methods.gain_lesion.evidence_radius_mm / lat)
         terms.append(
             Term(
                 "evidence",

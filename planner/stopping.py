@@ -64,9 +64,7 @@ def hideable_points(
     (Q,) bool — the opening, restricted to the query points.
     """
     ids = world.lattice.ids
-    valid = ids >= 0
-    unobserved = np.zeros(ids.shape, dtype=bool)
-    unobserved[valid] = ~np.asarray(observed, dtype=bool)[ids[valid]]
+    unobserved = _on_grid(ids, ~np.asarray(observed, dtype=bool))
     ball = lattice_ball(radius_mm / world.lattice.spacing_mm)
     centres = ndimage.binary_erosion(unobserved, structure=ball, border_value=0)
     opening = ndimage.binary_dilation(centres, structure=ball) & unobserved
@@ -89,15 +87,22 @@ def dilate_points(
     """Query points within ``radius_mm`` of a marked one (``points``: (Q,) bool), by a
     dilation of the lattice grid with a ball (the same element as :func:`hideable_points`)."""
     ids = world.lattice.ids
-    valid = ids >= 0
-    grid = np.zeros(ids.shape, dtype=bool)
-    grid[valid] = np.asarray(points, dtype=bool)[ids[valid]]
+    grid = _on_grid(ids, np.asarray(points, dtype=bool))
     near = ndimage.binary_dilation(
         grid, structure=lattice_ball(radius_mm / world.lattice.spacing_mm)
     )
     out = np.zeros(len(points), dtype=bool)
-    out[ids[near & valid]] = True
+    out[ids[near & (ids >= 0)]] = True
     return out
+
+
+def _on_grid(ids: NDArray[np.int64], values: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Per-query-point ``values`` laid out on the lattice grid (False off the lattice:
+    outside the organ or out of every cone's reach)."""
+    valid = ids >= 0
+    grid = np.zeros(ids.shape, dtype=bool)
+    grid[valid] = values[ids[valid]]
+    return grid
 
 
 def prior_stop_measures(

@@ -151,10 +151,7 @@ class JobWriter:
         """Hand a validated job over; the future gives the queued :class:`Job` once it is
         committed, or raises :class:`QueueFull` (nothing written) or the write's error."""
         sub = _Submission(job_id, kind, params, max_queue, cleanup)
-        with self._lock:
-            if self._closed:
-                raise WriterStopped("the server is shutting down; retry later")
-            self._queue.put(sub)
+        self._enqueue(sub, "the server is shutting down; retry later")
         return sub.future
 
     def finish_nowait(
@@ -170,11 +167,16 @@ class JobWriter:
         already final) once committed and fsync'd. Raises :class:`WriterStopped` once stopped: the
         caller then records it itself."""
         item = _Finish(job_id, state, error, summary)
+        self._enqueue(item, "the job writer has stopped")
+        return item.future
+
+    def _enqueue(self, item: _Submission | _Finish, stopped: str) -> None:
+        """Queue ``item`` for the writer thread; :class:`WriterStopped` (``stopped``) once
+        :meth:`stop` has begun, so nothing is queued behind the stop marker."""
         with self._lock:
             if self._closed:
-                raise WriterStopped("the job writer has stopped")
+                raise WriterStopped(stopped)
             self._queue.put(item)
-        return item.future
 
     async def submit(
         self,

@@ -65,7 +65,7 @@ from anatomap.planner.kernels import (
     rbf_support,
 )
 
-__all__ = ["HilbertMap", "hinge_lattice", "hinge_shape"]
+__all__ = ["HilbertMap", "hinge_lattice"]
 
 
 def _probit(
@@ -80,14 +80,6 @@ def _probit(
 
 #: The 26-neighbourhood of the hinge grid (one halo ring).
 _CUBE = ndimage.generate_binary_structure(3, 3)
-
-
-def hinge_shape(
-    box_min_mm: NDArray[np.floating], box_max_mm: NDArray[np.floating], config: MapConfig
-) -> tuple[int, int, int]:
-    """The hinge lattice's shape over a box (:meth:`MapConfig.lattice_shape`)."""
-    ext = np.asarray(box_max_mm, dtype=np.float64) - np.asarray(box_min_mm, dtype=np.float64)
-    return config.lattice_shape((float(ext[0]), float(ext[1]), float(ext[2])))
 
 
 def hinge_lattice(
@@ -191,8 +183,9 @@ class HilbertMap:
         self.config = config or MapConfig()
         self.box_min_mm = np.asarray(box_min_mm, dtype=np.float64)
         self.box_max_mm = np.asarray(box_max_mm, dtype=np.float64)
-        #: The hinge lattice's shape (:func:`hinge_shape`).
-        self.shape = hinge_shape(self.box_min_mm, self.box_max_mm, self.config)
+        #: The hinge lattice's shape (:meth:`MapConfig.lattice_shape` of the box).
+        ext = self.box_max_mm - self.box_min_mm
+        self.shape = self.config.lattice_shape((float(ext[0]), float(ext[1]), float(ext[2])))
         self.hinges_mm, self.spacing_mm = hinge_lattice(
             self.box_min_mm, self.box_max_mm, self.shape
         )

@@ -49,7 +49,7 @@ from anatomap.planner.planning.base import (
 )
 from anatomap.planner.stopping import hideable_points
 
-__all__ = ["GainHideable", "GainLookahead", "GainRate"]
+__all__ = ["GainHideable", "GainLookahead", "GainRate", "context_hideable", "hideable_weights"]
 
 
 class GainRate(GoalPlanner):
@@ -224,10 +224,7 @@ def hideable_weights(
     """:class:`GainHideable`'s weights from :class:`GainRate`'s ``w``: kept where the
     point could hide a whole untouched tumor or the map sees evidence (``μ' > evidence ·
     ρ``), 0 elsewhere; all of ``w`` when nothing is kept."""
-    hide = ctx.hideable
-    if hide is None:
-        radius = ctx.config.stop.min_tumor_radius_mm
-        hide = hideable_points(ctx.geometry, ctx.observed, radius)
+    hide = context_hideable(ctx)
     threshold = evidence * base_rate * ctx.config.map.lattice_mm**3
     keep = (hide | (w > threshold)) & (w > 0)
     if not keep.any():
@@ -236,3 +233,11 @@ def hideable_weights(
         # point as gain-rate does rather than stopping short ("stuck").
         return w
     return np.where(keep, w, 0.0)
+
+
+def context_hideable(ctx: PlanContext) -> NDArray[np.bool_]:
+    """The context's hideable points (the episode measures them every iteration), or
+    :func:`hideable_points` of its observed mask when the caller did not."""
+    if ctx.hideable is not None:
+        return ctx.hideable
+    return hideable_points(ctx.geometry, ctx.observed, ctx.config.stop.min_tumor_radius_mm)

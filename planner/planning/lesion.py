@@ -43,9 +43,13 @@ from numpy.typing import NDArray
 from anatomap.planner.config import EpisodeConfig, GainLesionConfig
 from anatomap.planner.mapping.information import calibrate
 from anatomap.planner.planning.base import PlanContext
-from anatomap.planner.planning.informed import GainLookahead, hideable_weights
+from anatomap.planner.planning.informed import (
+    GainLookahead,
+    context_hideable,
+    hideable_weights,
+)
 from anatomap.planner.sensing.world import SensingGeometry
-from anatomap.planner.stopping import dilate_points, hideable_points
+from anatomap.planner.stopping import dilate_points
 
 __all__ = ["GainLesion"]
 
@@ -79,11 +83,7 @@ class GainLesion(GainLookahead):
         if s.floor == "all":
             mu = np.maximum(mu, s.base_rate)
         elif s.floor == "hideable":
-            hide = ctx.hideable
-            if hide is None:
-                hide = hideable_points(
-                    ctx.geometry, ctx.observed, ctx.config.stop.min_tumor_radius_mm
-                )
+            hide = context_hideable(ctx)
             mu[hide] = np.maximum(mu[hide], s.base_rate)
         near = self.near_evidence(ctx)
         mu[near] = np.maximum(mu[near], s.evidence_probability)

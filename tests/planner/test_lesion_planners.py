@@ -106,7 +106,10 @@ def test_visibility_weights_favour_points_few_cones_see():
 
 def test_isotropic_hinge_layout_keeps_the_count_and_evens_the_spacing():
     from anatomap.planner.config import MapConfig
-    from anatomap.planner.mapping.hilbert_map import HilbertMap, hinge_shape
+    from anatomap.planner.mapping.hilbert_map import HilbertMap
+
+    def hinge_shape(lo, hi, cfg):
+        return cfg.lattice_shape(tuple(float(e) for e in np.asarray(hi) - np.asarray(lo)))
 
     lo, hi = np.zeros(3), np.array([150.0, 71.0, 150.0])
     assert hinge_shape(lo, hi, MapConfig()) == (17, 17, 12)  # as given (the paper)
