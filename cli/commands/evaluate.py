@@ -11,6 +11,9 @@ synthetic-dev    the same drawn with seed 1 (for developing and tuning)
 phantoms         12 varied LiTS-format phantoms (``anatomap phantoms --varied --seed 10``),
                  ingested through the pipeline, × 10 starts, seed 10
 phantoms-dev     the same with seed 11
+phantoms-large   30 varied phantoms drawn with seed 10 × 10 starts, seed 10: ``phantoms``'
+                 12 (phantom N comes from ``(seed, N)``, so their 120 trials are the
+                 same) and 18 more, for a ranking that rests on more than 12 organs
 ===============  ==========================================================================
 
 The benchmark suites' seeds (0 and 10) are for reporting only: develop and tune on the
@@ -54,6 +57,7 @@ SUITES = {
         Suite("synthetic-dev", "synthetic", 30, 10, 1, dev_twin_of="synthetic-large"),
         Suite("phantoms", "phantoms", 12, 10, 10),
         Suite("phantoms-dev", "phantoms", 12, 10, 11, dev_twin_of="phantoms"),
+        Suite("phantoms-large", "phantoms", 30, 10, 10),
     )
 }
 
@@ -75,7 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--suite",
         choices=sorted(SUITES),
-        help="a benchmark suite: synthetic-large, phantoms, or their -dev twins (see --help)",
+        help="a benchmark suite: synthetic-large, phantoms, phantoms-large, or the -dev "
+        "twins (see --help)",
     )
     p.add_argument(
         "--layouts",

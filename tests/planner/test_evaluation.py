@@ -222,6 +222,7 @@ def test_suite_arguments(tmp_path, capsys):
         "synthetic-dev": ("synthetic", 30, 10, 1),
         "phantoms": ("phantoms", 12, 10, 10),
         "phantoms-dev": ("phantoms", 12, 10, 11),
+        "phantoms-large": ("phantoms", 30, 10, 10),
     }
 
 
