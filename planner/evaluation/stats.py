@@ -13,6 +13,21 @@ runs every trial from the same start vertex. The rules (issue 10):
 - AUPRC exists for every trial: its mean has a bootstrap CI, and a method's paired
   AUPRC difference to a reference (``mean(A − R)`` over all paired trials) has one too.
 
+Two CIs per paired figure, from the same trials:
+
+- the **trial CI** (``ci_low`` / ``ci_high``, ``auprc_diff_ci_*``) resamples the paired
+  trials. It says whether the two planners differ *on these scenarios*: a suite is N
+  scenarios × a few starts, and starts on one scenario are strongly correlated, so this
+  CI is conditional on the scenarios drawn. Planners are ranked on it (issue 10);
+- the **scenario CI** (``ci_scenario_low`` / ``ci_scenario_high``,
+  ``auprc_diff_ci_scenario_*``) resamples *scenarios* with replacement, each bringing
+  all its paired trials (a cluster bootstrap). It says what to expect on new scenarios
+  of the same kind, and is usually wider; read it before generalising a ranking beyond
+  the suite. The cluster bootstrap of a ratio of sums is the paired bootstrap of the
+  per-scenario sums (the AUPRC mean difference: per-scenario sum of differences over
+  per-scenario count), so both use :func:`bootstrap_ci`; scenarios are taken in sorted
+  id order. Fewer than two scenarios give NaN.
+
 CIs come from :func:`scipy.stats.bootstrap` (``paired=True`` for two samples), BCa with
 :data:`N_RESAMPLES` resamples and a fixed seed (:data:`BOOTSTRAP_SEED`), so the same
 trials always give the same interval. BCa is undefined when the jackknife has no spread
@@ -47,8 +62,10 @@ __all__ = [
     "compare_runs",
     "config_differences",
     "has_setting",
+    "identity_stats",
     "index_trials",
     "mean_ci",
+    "pair_up",
     "paired_stats",
     "trial_key",
     "verdict",
@@ -181,29 +198,57 @@ def verdict(ci_low: float, ci_high: float) -> str:
     return "not separated"
 
 
+def _per_scenario(
+    scenarios: Sequence[str], *columns: NDArray[np.float64]
+) -> list[NDArray[np.float64]]:
+    """Each column summed per scenario, scenarios in sorted id order (the clusters of
+    the scenario bootstrap)."""
+    if not len(scenarios):
+        return [np.zeros(0) for _ in columns]
+    _, inverse = np.unique(np.asarray(scenarios, dtype=str), return_inverse=True)
+    n = int(inverse.max()) + 1
+    return [np.bincount(inverse, weights=c, minlength=n).astype(np.float64) for c in columns]
+
+
 def paired_stats(pairs: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]]) -> dict[str, Any]:
     """Statistics of ``(method_trial, reference_trial)`` pairs (the same trial key).
 
     Returns ``{"n_pairs", "ratio", "ci_low", "ci_high", "wins", "losses", "ties",
     "auprc_diff", "auprc_diff_ci_low", "auprc_diff_ci_high", "n_auprc_pairs",
-    "reached_method", "reached_reference", "verdict"}``. The length figures use the pairs
-    *both* reached (``n_pairs`` of them); ``ratio`` is Σ method / Σ reference over those.
-    The AUPRC difference is mean(method − reference) over every pair with both finite.
+    "reached_method", "reached_reference", "verdict", "n_scenarios", "ci_scenario_low",
+    "ci_scenario_high", "auprc_diff_ci_scenario_low", "auprc_diff_ci_scenario_high",
+    "n_auprc_scenarios", "verdict_scenarios"}``. The length figures use the pairs *both*
+    reached (``n_pairs`` of them, over ``n_scenarios`` scenarios); ``ratio`` is
+    Σ method / Σ reference over those. The AUPRC difference is mean(method − reference)
+    over every pair with both finite (``n_auprc_pairs``, over ``n_auprc_scenarios``).
+    The ``*_scenario_*`` CIs resample scenarios (``trial["scenario"]``) instead of
+    trials (see the module docstring); ``verdict_scenarios`` is :func:`verdict` of the
+    scenario CI.
     """
     both = [(a, b) for a, b in pairs if a["reached"] and b["reached"]]
     arc_a = np.asarray([a["arc_length_mm"] for a, _ in both], dtype=np.float64)
     arc_b = np.asarray([b["arc_length_mm"] for _, b in both], dtype=np.float64)
+    scen = [str(a["scenario"]) for a, _ in both]
+    sum_a, sum_b = _per_scenario(scen, arc_a, arc_b)
     ratio = math.nan
     low = high = math.nan
+    s_low = s_high = math.nan
     if both and float(arc_b.sum()) > 0:
         ratio = float(arc_a.sum() / arc_b.sum())
         low, high = bootstrap_ci([arc_a, arc_b], _ratio_of_sums, paired=True)
+        s_low, s_high = bootstrap_ci([sum_a, sum_b], _ratio_of_sums, paired=True)
     diff = arc_a - arc_b
     au = np.asarray([(a.get("auprc"), b.get("auprc")) for a, b in pairs], dtype=np.float64).reshape(
         -1, 2
     )
-    au = au[np.isfinite(au).all(axis=1)]
+    ok = np.isfinite(au).all(axis=1)
+    au = au[ok]
     d = mean_ci(au[:, 0] - au[:, 1])
+    au_scen = [str(a["scenario"]) for (a, _), keep in zip(pairs, ok, strict=True) if keep]
+    d_sum, d_n = _per_scenario(au_scen, au[:, 0] - au[:, 1], np.ones(len(au)))
+    d_low = d_high = math.nan
+    if len(au):
+        d_low, d_high = bootstrap_ci([d_sum, d_n], _ratio_of_sums, paired=True)
     return {
         "n_pairs": len(both),
         "ratio": ratio,
@@ -219,16 +264,29 @@ def paired_stats(pairs: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]]) -
         "reached_method": sum(bool(a["reached"]) for a, _ in pairs),
         "reached_reference": sum(bool(b["reached"]) for _, b in pairs),
         "verdict": verdict(low, high),
+        "n_scenarios": len(sum_a),
+        "ci_scenario_low": s_low,
+        "ci_scenario_high": s_high,
+        "auprc_diff_ci_scenario_low": d_low,
+        "auprc_diff_ci_scenario_high": d_high,
+        "n_auprc_scenarios": len(d_n),
+        "verdict_scenarios": verdict(s_low, s_high),
     }
 
 
 def identity_stats(trials: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """:func:`paired_stats` of a method against itself, without a bootstrap: ratio 1
-    (CI [1, 1]) over its reached trials, AUPRC difference 0."""
+    (trial and scenario CIs [1, 1]) over its reached trials, AUPRC difference 0."""
     reached = sum(bool(t["reached"]) for t in trials)
     n_au = len(_finite(t.get("auprc") for t in trials))
     one = 1.0 if reached else math.nan
     zero = 0.0 if n_au else math.nan
+    scenarios = {str(t["scenario"]) for t in trials if t["reached"]}
+    au_scenarios = {
+        str(t["scenario"])
+        for t in trials
+        if t.get("auprc") is not None and math.isfinite(float(t["auprc"]))
+    }
     return {
         "n_pairs": reached,
         "ratio": one,
@@ -244,6 +302,13 @@ def identity_stats(trials: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "reached_method": reached,
         "reached_reference": reached,
         "verdict": "not separated",
+        "n_scenarios": len(scenarios),
+        "ci_scenario_low": one,
+        "ci_scenario_high": one,
+        "auprc_diff_ci_scenario_low": zero,
+        "auprc_diff_ci_scenario_high": zero,
+        "n_auprc_scenarios": len(au_scenarios),
+        "verdict_scenarios": "not separated",
     }
 
 
