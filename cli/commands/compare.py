@@ -4,8 +4,11 @@ Trials are paired across the two runs by ``(method, scenario, start_index, seed)
 method in both runs: the ratio of sums B / A over the trials reached in both (< 1: B is
 shorter), its bootstrap 95 % CI, wins / losses / ties of B, the reached counts in each
 run, the AUPRC difference B − A with its CI and a verdict (B shorter / longer / not
-separated, from the CI against 1). Settings that differ between the two runs' configs are
-listed first. Either file may also be a regression-gate baseline (``--write-baseline``).
+separated, from the CI against 1). Each CI is shown twice: over trials (do the runs
+differ on these scenarios?) and over scenarios (scenarios resampled, each with all its
+trials: what to expect on new scenarios of the same kind), with the verdict of each.
+Settings that differ between the two runs' configs are listed first. Either file may also
+be a regression-gate baseline (``--write-baseline``).
 """
 
 from __future__ import annotations
@@ -92,7 +95,14 @@ def run(args: argparse.Namespace) -> int:
             "a": str(args.a),
             "b": str(args.b),
             "config_differences": [{"key": k, "a": va, "b": vb} for k, va, vb in diffs],
-            "methods": {m: {**r, "verdict": _verdict(r["verdict"])} for m, r in rows.items()},
+            "methods": {
+                m: {
+                    **r,
+                    "verdict": _verdict(r["verdict"]),
+                    "verdict_scenarios": _verdict(r["verdict_scenarios"]),
+                }
+                for m, r in rows.items()
+            },
         }
         print(json.dumps(out, indent=1, allow_nan=True))
         return 0
@@ -105,17 +115,21 @@ def run(args: argparse.Namespace) -> int:
         print("configs: same settings")
     print()
     print(
-        "| method | common trials | reached A | reached B | pairs | ratio B/A [95% CI] | "
-        "W/L/T (B) | ΔAUPRC B−A [95% CI] | verdict |"
+        "| method | common trials | reached A | reached B | pairs | scenarios | "
+        "ratio B/A [95% CI] | CI over scenarios | W/L/T (B) | ΔAUPRC B−A [95% CI] | "
+        "ΔAUPRC CI over scenarios | verdict | verdict over scenarios |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m, r in rows.items():
         print(
             f"| {m} | {r['common']} | {r['reached_a']} | {r['reached_b']} | {r['n_pairs']} | "
+            f"{r['n_scenarios']} | "
             f"{_f(r['ratio'])} [{_f(r['ci_low'])}, {_f(r['ci_high'])}] | "
+            f"[{_f(r['ci_scenario_low'])}, {_f(r['ci_scenario_high'])}] | "
             f"{r['wins']}/{r['losses']}/{r['ties']} | {_f(r['auprc_diff'], 3, '+')} "
             f"[{_f(r['auprc_diff_ci_low'])}, {_f(r['auprc_diff_ci_high'])}] | "
-            f"{_verdict(r['verdict'])} |"
+            f"[{_f(r['auprc_diff_ci_scenario_low'])}, {_f(r['auprc_diff_ci_scenario_high'])}] | "
+            f"{_verdict(r['verdict'])} | {_verdict(r['verdict_scenarios'])} |"
         )
     only = sorted(
         ({t["method"] for t in a["trials"]} ^ {t["method"] for t in b["trials"]}) - set(rows)
@@ -123,8 +137,11 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(
         "Ratio: Σ arc length in B / Σ in A over the trials reached in both (< 1: B shorter), "
-        "paired bootstrap 95% CI; W/L/T: trials where B was shorter / longer / equal; "
-        "reached counts over the common trials."
+        "paired bootstrap 95% CI over trials (do the runs differ on these scenarios?); "
+        "CI over scenarios: scenarios resampled, each with all its pairs (what to expect "
+        "on new scenarios of the same kind); scenarios: those with a pair reached in both; "
+        "W/L/T: trials where B was shorter / longer / equal; reached counts over the "
+        "common trials."
     )
     if only:
         print(f"in one run only (not compared): {', '.join(only)}")

@@ -8,7 +8,8 @@ network. It holds
 - the summary table (one row per method): trials, reached, arc length to the detection
   target (median [q1, q3], mean ± std, reached trials only), AUPRC mean with its CI, the
   paired comparisons against ``ours`` and ``oracle`` (ratio with CI, wins/losses/ties,
-  AUPRC difference with CI), detection, positive rate, iteration time;
+  AUPRC difference with CI; against ``ours`` also both CIs over scenarios — scenarios
+  resampled, each with all its trials), detection, positive rate, iteration time;
 - the unreached trials;
 - interactive plots: arc length and AUPRC per method (box + every trial), detection
   against arc length (each trial's curve, per method);
@@ -113,6 +114,12 @@ def _ci(mean: Any, lo: Any, hi: Any, digits: int = 3) -> str:
     return f"{_f(mean, digits)} [{_f(lo, digits)}, {_f(hi, digits)}]"
 
 
+def _interval(lo: Any, hi: Any, digits: int = 3) -> str:
+    if _num(lo) is None or _num(hi) is None:
+        return "–"
+    return f"[{_f(lo, digits)}, {_f(hi, digits)}]"
+
+
 def _plain(data: Any) -> Any:
     """JSON-safe: NaN/±inf → null (JavaScript's JSON has neither)."""
     if isinstance(data, dict):
@@ -146,7 +153,9 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
         "<th scope=col>arc length (mm), mean ± std</th>"
         "<th scope=col>AUPRC, mean [95% CI]</th>"
         "<th scope=col>arc ratio vs ours [CI] (W/L/T)</th>"
+        "<th scope=col>CI over scenarios</th>"
         "<th scope=col>ΔAUPRC vs ours [CI]</th>"
+        "<th scope=col>ΔAUPRC CI over scenarios</th>"
         "<th scope=col>arc ratio vs oracle [CI] (W/L/T)</th>"
         "<th scope=col>detection</th><th scope=col>positive rate</th>"
         "<th scope=col>median iteration (ms)</th><th scope=col>separated</th></tr>"
@@ -172,6 +181,13 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
 
         ours_ratio, ours_diff = vs("ours")
         oracle_ratio, _ = vs("oracle")
+        q_ours = paired.get("ours") or {}
+        scen = _interval(q_ours.get("ci_scenario_low"), q_ours.get("ci_scenario_high"))
+        if _num(q_ours.get("n_scenarios")) is not None and scen != "–":
+            scen += f" ({q_ours['n_scenarios']} scenarios)"
+        scen_diff = _interval(
+            q_ours.get("auprc_diff_ci_scenario_low"), q_ours.get("auprc_diff_ci_scenario_high")
+        )
         median = _f(arc.get("median"))
         quart = f"[{_f(arc.get('q1'))}, {_f(arc.get('q3'))}]" if _num(arc.get("q1")) else ""
         sep = s.get("separated_from_reference")
@@ -181,7 +197,9 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
             f"{_f(arc.get('mean'))} ± {_f(arc.get('std'))}",
             _ci(au.get("mean"), au.get("ci_low"), au.get("ci_high")),
             ours_ratio if m != "ours" else "(reference)",
+            scen if m != "ours" else "",
             ours_diff if m != "ours" else "",
+            scen_diff if m != "ours" else "",
             oracle_ratio if m != "oracle" else "(reference)",
             _f(s.get("detection_mean"), 3),
             _f(s.get("positive_rate_mean"), 3),
@@ -193,7 +211,9 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
     return (
         '<table id="summary-table"><caption>Summary per method. Arc length counts reached '
         "trials only; ratios are paired (same scenario, start and seed) with bootstrap "
-        "CIs.</caption>"
+        "CIs over trials (do the planners differ on these scenarios?) and over scenarios "
+        "(scenarios resampled, each with all its trials: what to expect on new scenarios "
+        "of the same kind).</caption>"
         f"<thead>{head}</thead><tbody>{''.join(rows)}</tbody></table>"
     )
 

@@ -58,6 +58,21 @@ def _ratio(p: dict[str, Any] | None) -> str:
     return f"{p['ratio']:.2f}{ci}"
 
 
+def _interval(lo: Any, hi: Any, digits: int) -> str:
+    """``[lo, hi]``, ``—`` when either end is missing or not finite."""
+    if not all(isinstance(x, int | float) and math.isfinite(x) for x in (lo, hi)):
+        return "—"
+    return f"[{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _scenario_ci(p: dict[str, Any] | None, key: str = "ci_scenario", digits: int = 2) -> str:
+    """The CI over scenarios (``[0.58, 0.95]``; ``—`` without one, e.g. one scenario or
+    a results.json written before it existed)."""
+    if not p:
+        return "—"
+    return _interval(p.get(f"{key}_low"), p.get(f"{key}_high"), digits)
+
+
 def _wlt(p: dict[str, Any] | None) -> str:
     return "—" if not p else f"{p['wins']}/{p['losses']}/{p['ties']}"
 
@@ -89,9 +104,9 @@ def format_summary(doc: dict[str, Any]) -> str:
         f"Wall time {doc.get('wall_seconds', 0):.0f} s.",
         "",
         "| method | reached | arc length mean (cm) | median [IQR] (cm) | ratio to ours [95% CI] | "
-        "W/L/T vs ours | ratio to oracle [95% CI] | AUPRC [95% CI] | ΔAUPRC vs ours [95% CI] | "
-        "median iteration (ms) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "CI over scenarios | W/L/T vs ours | ratio to oracle [95% CI] | AUPRC [95% CI] | "
+        "ΔAUPRC vs ours [95% CI] | ΔAUPRC CI over scenarios | median iteration (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m, r in summary.items():
         arc, au = r["arc_length_mm"], r["auprc"]
@@ -105,21 +120,31 @@ def format_summary(doc: dict[str, Any]) -> str:
         lines.append(
             f"| {m} | {r['reached']}/{r['trials']} | {_cm(arc['mean'])} | "
             f"{_cm(arc['median'])} [{_cm(arc['q1'])}–{_cm(arc['q3'])}] | "
-            f"{_ratio(ours)} | {_wlt(ours)} | {_ratio(oracle)} | "
+            f"{_ratio(ours)} | {_scenario_ci(ours)} | {_wlt(ours)} | {_ratio(oracle)} | "
             f"{_fmt(au['mean'], 3)} [{_fmt(au['ci_low'], 3)}, {_fmt(au['ci_high'], 3)}] | "
-            f"{d_au} | {_fmt(r['median_iteration_ms'], 1)} |"
+            f"{d_au} | {_scenario_ci(ours, 'auprc_diff_ci_scenario', 3)} | "
+            f"{_fmt(r['median_iteration_ms'], 1)} |"
         )
     separated = [
         f"{m} is {r['separated_from_reference']}"
         for m, r in summary.items()
         if m != "ours" and r["separated_from_reference"] != "not separated"
     ]
+    over_scenarios = [
+        f"{m} is {v}"
+        for m, r in summary.items()
+        if m != "ours"
+        and (v := (r["paired"].get("ours") or {}).get("verdict_scenarios", "not separated"))
+        != "not separated"
+    ]
     positive_rate = next(iter(summary.values()))["positive_rate_mean"] if summary else math.nan
     if "ours" in summary:
         lines += [
             "",
             "Separated from `ours` (95 % CI of the paired ratio wholly below or above 1): "
-            + ("; ".join(separated) + "." if separated else "none."),
+            + ("; ".join(separated) + "." if separated else "none.")
+            + " Over scenarios (the CI over scenarios wholly below or above 1): "
+            + ("; ".join(over_scenarios) + "." if over_scenarios else "none."),
         ]
     lines += [
         "",
@@ -127,7 +152,11 @@ def format_summary(doc: dict[str, Any]) -> str:
         "that reached it (n in `reached`); unreached trials are listed below, never "
         "averaged in. Ratio: Σ arc length(method) / Σ arc length(reference) over the trials "
         "both reached (< 1: the method is shorter), with a paired bootstrap 95 % CI (BCa, "
-        f"{N_RESAMPLES:,} resamples). W/L/T: trials where the method was shorter / longer / "
+        f"{N_RESAMPLES:,} resamples). That CI resamples trials: it says whether the two "
+        "differ on these scenarios. The CI over scenarios resamples scenarios, each with all "
+        "its trials: what to expect on new scenarios of the same kind (rank on the first, "
+        "read the second before generalising). W/L/T: trials where the method was shorter / "
+        "longer / "
         "within 1e-6 mm. AUPRC: average precision of the final map over the evaluation "
         "points, over every trial (a random classifier scores the positive rate, "
         f"{_fmt(positive_rate, 4)} on average); ΔAUPRC: paired mean difference to `ours`.",

@@ -241,10 +241,10 @@ def paired_stats(pairs: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]]) -
     au = np.asarray([(a.get("auprc"), b.get("auprc")) for a, b in pairs], dtype=np.float64).reshape(
         -1, 2
     )
-    ok = np.isfinite(au).all(axis=1)
+    ok = np.asarray(np.isfinite(au).all(axis=1), dtype=bool)
     au = au[ok]
     d = mean_ci(au[:, 0] - au[:, 1])
-    au_scen = [str(a["scenario"]) for (a, _), keep in zip(pairs, ok, strict=True) if keep]
+    au_scen = [str(a["scenario"]) for (a, _), keep in zip(pairs, ok.tolist(), strict=True) if keep]
     d_sum, d_n = _per_scenario(au_scen, au[:, 0] - au[:, 1], np.ones(len(au)))
     d_low = d_high = math.nan
     if len(au):

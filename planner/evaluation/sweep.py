@@ -370,12 +370,17 @@ def summarize(
          "auprc": {"n", "mean", "ci_low", "ci_high"},                   # all trials
          "paired": {REF: {"n_pairs", "ratio", "ci_low", "ci_high", "wins", "losses",
                           "ties", "auprc_diff", "auprc_diff_ci_low",
-                          "auprc_diff_ci_high", ...}},   # REF in ("ours", "oracle") run
+                          "auprc_diff_ci_high", "verdict",
+                          "n_scenarios", "ci_scenario_low", "ci_scenario_high",
+                          "auprc_diff_ci_scenario_low", "auprc_diff_ci_scenario_high",
+                          "verdict_scenarios", ...}},   # REF in ("ours", "oracle") run
          "positive_rate_mean", "detection_mean", "median_iteration_ms",
          "separated_from_reference": "shorter" | "longer" | "not separated",
          "lesions": lesion_summary(...)}   # per-lesion found rates (evaluation.lesions)
 
-    ``separated_from_reference`` reads the CI of the paired ratio to ``reference``.
+    ``separated_from_reference`` reads the (trial-level) CI of the paired ratio to
+    ``reference``; the ``*_scenario_*`` CIs resample scenarios instead of trials (what
+    to expect on new scenarios; see :mod:`anatomap.planner.evaluation.stats`).
     """
     from anatomap.planner.evaluation import stats
     from anatomap.planner.evaluation.lesions import lesion_summary

@@ -49,10 +49,14 @@ def test_compare_table(runs, capsys) -> None:
     assert main(["compare", str(a), str(b)]) == 0
     out = capsys.readouterr().out
     assert "episode.planner.lam: A 7000.0, B 1.0" in out
-    assert "| ours | 6 | 6 | 6 | 6 | 0.800 [0.800, 0.800] | 6/0/0 | +0.050" in out
-    assert "B shorter |" in out
-    assert "| astar-distance | 6 | 6 | 5 | 5 | 1.000 [1.000, 1.000] | 0/0/5 |" in out
-    assert "not separated |" in out
+    assert (
+        "| ours | 6 | 6 | 6 | 6 | 3 | 0.800 [0.800, 0.800] | [0.800, 0.800] | 6/0/0 | +0.050 "
+        "[0.050, 0.050] | [0.050, 0.050] | B shorter | B shorter |"
+    ) in out
+    assert (
+        "| astar-distance | 6 | 6 | 5 | 5 | 3 | 1.000 [1.000, 1.000] | [1.000, 1.000] | 0/0/5 |"
+    ) in out
+    assert "not separated | not separated |" in out
     assert "in one run only (not compared): oracle" in out
 
 
@@ -97,3 +101,39 @@ def test_compare_errors(runs, tmp_path, capsys) -> None:
     assert "--methods: not in both" in capsys.readouterr().err
     assert main(["compare", str(tmp_path), str(a)]) == 2
     assert "is a directory" in capsys.readouterr().err
+
+
+def test_compare_shows_the_ci_over_scenarios(tmp_path, capsys) -> None:
+    # 3 scenarios × 4 starts: B is shorter on every start of two scenarios and longer on
+    # the third, nearly the same ratio on each start of a scenario. Over these trials B is
+    # shorter; over scenarios it is not separated.
+    factor = {"s0": 0.5, "s1": 0.6, "s2": 1.1}
+    a_trials, b_trials = [], []
+    for s, f in factor.items():
+        for j in range(4):
+            ref = 100.0 + 20 * j
+            a_trials.append({**_trial("ours", 0, ref), "scenario": s, "start_index": j})
+            b = {**_trial("ours", 0, f * ref * (1 + 0.01 * j)), "scenario": s, "start_index": j}
+            b_trials.append(b)
+    a = _write(tmp_path / "a.json", a_trials)
+    b = _write(tmp_path / "b.json", b_trials)
+    from anatomap.planner.evaluation.stats import compare_runs
+
+    r = compare_runs(a_trials, b_trials)["ours"]
+    assert r["n_scenarios"] == 3 and r["verdict"] == "shorter"
+    assert r["ci_scenario_high"] - r["ci_scenario_low"] > r["ci_high"] - r["ci_low"]
+    assert main(["compare", str(a), str(b)]) == 0
+    out = capsys.readouterr().out
+    assert "| pairs | scenarios | ratio B/A [95% CI] | CI over scenarios | W/L/T (B) |" in out
+    assert "| ΔAUPRC CI over scenarios | verdict | verdict over scenarios |" in out
+    lo, hi = r["ci_scenario_low"], r["ci_scenario_high"]
+    assert (
+        f"| ours | 12 | 12 | 12 | 12 | 3 | {r['ratio']:.3f} [{r['ci_low']:.3f}, "
+        f"{r['ci_high']:.3f}] | [{lo:.3f}, {hi:.3f}] | 8/4/0 |"
+    ) in out
+    assert "| B shorter | not separated |" in out
+    assert main(["compare", str(a), str(b), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)["methods"]["ours"]
+    assert doc["n_scenarios"] == 3
+    assert (doc["ci_scenario_low"], doc["ci_scenario_high"]) == pytest.approx((lo, hi))
+    assert (doc["verdict"], doc["verdict_scenarios"]) == ("B shorter", "not separated")

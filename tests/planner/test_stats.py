@@ -7,7 +7,9 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+from scipy import stats as scipy_stats
 
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.evaluation import summarize, write_json_atomic
@@ -159,6 +161,11 @@ def test_summary_markdown_lists_unreached(summary: dict[str, Any]) -> None:
     text = format_summary(doc)
     assert "| half | 6/6 |" in text
     assert "0.50 [0.50, 0.50]" in text and "5/0/0" in text
+    assert "| ratio to ours [95% CI] | CI over scenarios | W/L/T vs ours |" in text
+    assert "| ΔAUPRC vs ours [95% CI] | ΔAUPRC CI over scenarios |" in text
+    assert "0.50 [0.50, 0.50] | [0.50, 0.50] | 5/0/0 |" in text  # half: both CIs exact
+    assert "+0.100 [0.100, 0.100] | [0.100, 0.100] |" in text
+    assert "Over scenarios (the CI over scenarios wholly below or above 1): half is " in text
     assert "| mixed | 5/6 |" in text and "2/1/1" in text
     assert "## Unreached trials" in text
     assert "| mixed | s0 | 2 | 1004 | max_length | 41.0 % | 90.0 |" in text
@@ -209,3 +216,164 @@ def test_has_setting_tells_a_setting_the_config_predates() -> None:
     assert not has_setting(cfg, "episode.map.hinge_layout")
     assert not has_setting(cfg, "episode.methods.gain_lesion.floor")
     assert has_setting(cfg, "scenarios(ids)")
+
+
+# ------------------------------------------------------------ CIs over scenarios
+def _pair_trial(method: str, scenario: str, j: int, arc: float, **kw: Any) -> dict:
+    return {
+        "method": method,
+        "scenario": scenario,
+        "start_index": j,
+        "seed": 100 + j,
+        "arc_length_mm": arc,
+        "reached": kw.get("reached", True),
+        "auprc": kw.get("auprc", 0.5),
+    }
+
+
+def _scipy_ci(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Σx / Σy's paired BCa CI straight from scipy (the settings the module documents)."""
+    res = scipy_stats.bootstrap(
+        (x, y),
+        lambda a, b, axis: np.sum(a, axis=axis) / np.sum(b, axis=axis),
+        paired=True,
+        vectorized=True,
+        n_resamples=10_000,
+        confidence_level=0.95,
+        method="BCa",
+        random_state=np.random.default_rng(20230),
+    )
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def test_scenario_ci_is_the_cluster_bootstrap_of_per_scenario_sums() -> None:
+    # 4 scenarios with 2-4 starts each (unequal clusters), lengths and AUPRCs that vary
+    # within and between scenarios; one pair the reference did not reach (left out of the
+    # lengths, kept in the AUPRC) and one pair without an AUPRC (left out of it).
+    rng = np.random.default_rng(7)
+    starts = {"liver-b": 3, "liver-a": 2, "liver-d": 4, "liver-c": 3}
+    factor = {"liver-a": 0.6, "liver-b": 0.9, "liver-c": 1.2, "liver-d": 0.75}
+    pairs = []
+    for s, n in starts.items():
+        for j in range(n):
+            ref = float(rng.uniform(80, 400))
+            arc = factor[s] * ref * float(rng.uniform(0.85, 1.15))
+            au_ref = float(rng.uniform(0.3, 0.8))
+            au = au_ref + float(rng.normal(0.02 * (factor[s] - 0.8), 0.03))
+            pairs.append(
+                (
+                    _pair_trial("m", s, j, arc, auprc=au),
+                    _pair_trial(
+                        "ours",
+                        s,
+                        j,
+                        ref,
+                        reached=(s, j) != ("liver-d", 1),
+                        auprc=math.nan if (s, j) == ("liver-b", 2) else au_ref,
+                    ),
+                )
+            )
+    p = paired_stats(pairs)
+    # The test's own per-scenario sums, scenarios in sorted id order.
+    ids = sorted(starts)
+    arc_m = {s: 0.0 for s in ids}
+    arc_r = {s: 0.0 for s in ids}
+    d_sum = {s: 0.0 for s in ids}
+    d_n = {s: 0.0 for s in ids}
+    for a, b in pairs:
+        if a["reached"] and b["reached"]:
+            arc_m[a["scenario"]] += a["arc_length_mm"]
+            arc_r[a["scenario"]] += b["arc_length_mm"]
+        if math.isfinite(a["auprc"]) and math.isfinite(b["auprc"]):
+            d_sum[a["scenario"]] += a["auprc"] - b["auprc"]
+            d_n[a["scenario"]] += 1
+    lo, hi = _scipy_ci(*(np.array([v[s] for s in ids]) for v in (arc_m, arc_r)))
+    d_lo, d_hi = _scipy_ci(*(np.array([v[s] for s in ids]) for v in (d_sum, d_n)))
+    assert math.isfinite(lo) and math.isfinite(d_lo)  # BCa defined: no fallback involved
+    assert p["n_scenarios"] == 4 and p["n_pairs"] == 11 and p["n_auprc_pairs"] == 11
+    assert p["ci_scenario_low"] == pytest.approx(lo, rel=1e-12)
+    assert p["ci_scenario_high"] == pytest.approx(hi, rel=1e-12)
+    assert p["auprc_diff_ci_scenario_low"] == pytest.approx(d_lo, rel=1e-12)
+    assert p["auprc_diff_ci_scenario_high"] == pytest.approx(d_hi, rel=1e-12)
+    # The point estimates are the trial-level ones; the intervals are not.
+    assert p["ratio"] == pytest.approx(sum(arc_m.values()) / sum(arc_r.values()))
+    assert p["auprc_diff"] == pytest.approx(sum(d_sum.values()) / sum(d_n.values()))
+    assert (p["ci_low"], p["ci_high"]) != (p["ci_scenario_low"], p["ci_scenario_high"])
+    assert p["verdict_scenarios"] == verdict(lo, hi)
+
+
+def test_one_scenario_has_no_scenario_ci() -> None:
+    pairs = [
+        (
+            _pair_trial("m", "s0", j, 90.0 + 7 * j, auprc=0.5 + 0.01 * j),
+            _pair_trial("r", "s0", j, 100.0 + 3 * j),
+        )
+        for j in range(6)
+    ]
+    p = paired_stats(pairs)
+    assert math.isfinite(p["ci_low"]) and math.isfinite(p["auprc_diff_ci_low"])
+    assert p["n_scenarios"] == 1 and p["n_auprc_scenarios"] == 1
+    for k in (
+        "ci_scenario_low",
+        "ci_scenario_high",
+        "auprc_diff_ci_scenario_low",
+        "auprc_diff_ci_scenario_high",
+    ):
+        assert math.isnan(p[k]), k
+    assert p["verdict_scenarios"] == "not separated"
+    none = paired_stats([])
+    assert none["n_scenarios"] == 0 and math.isnan(none["ci_scenario_low"])
+
+
+def test_scenario_ci_is_wider_when_starts_agree_but_scenarios_disagree() -> None:
+    # Within a scenario every start gives (nearly) the same ratio; between scenarios it
+    # ranges from 0.5 to 1.3. Over these 40 trials the method is shorter; over new
+    # scenarios of this kind that does not follow.
+    factors = {"s0": 0.5, "s1": 0.7, "s2": 0.9, "s3": 1.3}
+    pairs = []
+    for s, f in factors.items():
+        for j in range(10):
+            ref = 100.0 + 10 * j
+            pairs.append(
+                (
+                    _pair_trial(
+                        "m", s, j, f * ref * (1 + 0.01 * (j % 3)), auprc=0.5 + 0.1 * (f - 0.9)
+                    ),
+                    _pair_trial("ours", s, j, ref),
+                )
+            )
+    p = paired_stats(pairs)
+    assert p["n_scenarios"] == 4 and p["n_pairs"] == 40
+    assert p["ci_scenario_low"] < p["ci_low"] < p["ratio"] < p["ci_high"] < p["ci_scenario_high"]
+    assert p["ci_scenario_high"] - p["ci_scenario_low"] > 2 * (p["ci_high"] - p["ci_low"])
+    assert (p["verdict"], p["verdict_scenarios"]) == ("shorter", "not separated")
+    au_trial = p["auprc_diff_ci_high"] - p["auprc_diff_ci_low"]
+    au_scen = p["auprc_diff_ci_scenario_high"] - p["auprc_diff_ci_scenario_low"]
+    assert au_scen > 2 * au_trial
+
+
+def test_summary_carries_the_scenario_cis(summary: dict[str, Any]) -> None:
+    # The fixture's trials alternate between scenarios s0 and s1.
+    half = summary["half"]["paired"]["ours"]
+    assert half["n_scenarios"] == 2
+    assert half["ci_scenario_low"] == pytest.approx(0.5)
+    assert half["ci_scenario_high"] == pytest.approx(0.5)
+    assert half["auprc_diff_ci_scenario_low"] == pytest.approx(0.1)
+    assert half["verdict_scenarios"] == "shorter"
+    same = summary["ours"]["paired"]["ours"]  # identity_stats: the same keys, exact
+    assert set(same) == set(half)
+    assert (same["n_scenarios"], same["ci_scenario_low"], same["ci_scenario_high"]) == (2, 1, 1)
+    assert same["auprc_diff_ci_scenario_low"] == 0 and same["verdict_scenarios"] == "not separated"
+    never = summary["never"]["paired"]["ours"]
+    assert never["n_scenarios"] == 0 and math.isnan(never["ci_scenario_low"])
+    assert never["n_auprc_scenarios"] == 2 and math.isfinite(never["auprc_diff_ci_scenario_low"])
+
+
+def test_html_report_shows_the_scenario_cis(summary: dict[str, Any]) -> None:
+    from anatomap.planner.evaluation.html_report import render_html_report
+
+    text = render_html_report({"summary": summary, "trials": []})
+    assert "<th scope=col>CI over scenarios</th>" in text
+    assert "<th scope=col>ΔAUPRC CI over scenarios</th>" in text
+    assert "<td>[0.500, 0.500] (2 scenarios)</td>" in text  # half vs ours
+    assert "<td>[0.100, 0.100]</td>" in text  # half's ΔAUPRC over scenarios
