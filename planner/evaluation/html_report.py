@@ -184,7 +184,8 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
         q_ours = paired.get("ours") or {}
         scen = _interval(q_ours.get("ci_scenario_low"), q_ours.get("ci_scenario_high"))
         if _num(q_ours.get("n_scenarios")) is not None and scen != "–":
-            scen += f" ({q_ours['n_scenarios']} scenarios)"
+            v = q_ours.get("verdict_scenarios")
+            scen += f" ({q_ours['n_scenarios']} scenarios{f'; {v}' if isinstance(v, str) else ''})"
         scen_diff = _interval(
             q_ours.get("auprc_diff_ci_scenario_low"), q_ours.get("auprc_diff_ci_scenario_high")
         )
@@ -204,7 +205,7 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
             _f(s.get("detection_mean"), 3),
             _f(s.get("positive_rate_mean"), 3),
             _f(s.get("median_iteration_ms"), 1),
-            "–" if sep is None else ("yes" if sep else "no"),
+            _separated(sep),
         ]
         tds = "".join(f"<td>{_e(c)}</td>" for c in cells)
         rows.append(f'<tr data-method="{_e(m)}"><th scope=row>{_e(m)}</th>{tds}</tr>')
@@ -216,6 +217,14 @@ def _summary_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:
         "of the same kind).</caption>"
         f"<thead>{head}</thead><tbody>{''.join(rows)}</tbody></table>"
     )
+
+
+def _separated(sep: Any) -> str:
+    """The summary's ``separated_from_reference`` ("shorter" / "longer" / "not separated";
+    an older document's bool as yes / no)."""
+    if isinstance(sep, str):
+        return sep
+    return "–" if sep is None else ("yes" if sep else "no")
 
 
 def _unreached_table(order: list[str], summary: dict[str, dict[str, Any]]) -> str:

@@ -375,5 +375,9 @@ def test_html_report_shows_the_scenario_cis(summary: dict[str, Any]) -> None:
     text = render_html_report({"summary": summary, "trials": []})
     assert "<th scope=col>CI over scenarios</th>" in text
     assert "<th scope=col>ΔAUPRC CI over scenarios</th>" in text
-    assert "<td>[0.500, 0.500] (2 scenarios)</td>" in text  # half vs ours
+    assert "<td>[0.500, 0.500] (2 scenarios; shorter)</td>" in text  # half vs ours
+    # separated_from_reference is a verdict string ("not separated" is no "yes").
+    assert '<tr data-method="ours">' in text
+    ours_row = text.split('<tr data-method="ours">')[1].split("</tr>")[0]
+    assert ours_row.endswith("<td>not separated</td>")
     assert "<td>[0.100, 0.100]</td>" in text  # half's ΔAUPRC over scenarios
