@@ -558,6 +558,15 @@ class PriorConfig(_Section):
         description="Lattice points whose CT tumor probability (after the blur) exceeds this "
         "receive a pseudo-observation; the rest keep the map's uninformed prior.",
     )
+    relative_probability: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="Also give a pseudo-observation to a lattice point whose CT probability "
+        "exceeds this fraction of the highest within twice the blur (and the base rate): the "
+        "blurred peak of a lesion smaller than about twice the blur is under min_probability, "
+        "so without this such a lesion, shown by the CT, does not reach the map. 0: off.",
+    )
     negative_rate: float | None = Field(
         None,
         gt=0.0,

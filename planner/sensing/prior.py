@@ -143,6 +143,11 @@ def ct_prior(world: World, config: PriorConfig, rng: np.random.Generator) -> CtP
     blur = config.registration_sigma_mm if config.blur_mm is None else config.blur_mm
     probability = _blur_on_lattice(world, occupancy, max(blur, 0.5 * sp))
     positive = probability > config.min_probability
+    if config.relative_probability > 0.0:
+        peak = _peak_on_lattice(world, probability, 2.0 * max(blur, 0.5 * sp))
+        positive |= (probability > config.relative_probability * peak) & (
+            probability > config.base_rate
+        )
     labels = soft_labels(probability, config.base_rate)
     if config.negative_rate is None:
         rows = np.flatnonzero(positive)
@@ -164,6 +169,23 @@ def _blur_on_lattice(world: World, values: NDArray[np.bool_], sigma_mm: float) -
     blurred = ndimage.gaussian_filter(grid, sigma_mm / lat.spacing_mm, mode="constant")
     out = np.zeros(len(values))
     out[ids[inside]] = np.clip(blurred[inside], 0.0, 1.0)
+    return out
+
+
+def _peak_on_lattice(world: World, values: NDArray[np.float64], radius_mm: float) -> NDArray:
+    """The highest of per-point ``values`` within ``radius_mm`` (a ball on the world
+    lattice; points outside the query lattice count as 0), read back at the query points."""
+    lat = world.lattice
+    ids = lat.ids
+    grid = np.zeros(ids.shape)
+    inside = ids >= 0
+    grid[inside] = values[ids[inside]]
+    r = max(1, int(radius_mm / lat.spacing_mm))
+    ax = np.arange(-r, r + 1)
+    ball = (ax[:, None, None] ** 2 + ax[None, :, None] ** 2 + ax[None, None, :] ** 2) <= r * r
+    peak = ndimage.maximum_filter(grid, footprint=ball, mode="constant")
+    out = np.zeros(len(values))
+    out[ids[inside]] = peak[inside]
     return out
 
 

@@ -291,3 +291,29 @@ def test_negative_rate_marks_the_ct_healthy_tissue() -> None:
     np.testing.assert_allclose(prior.soft_labels[healthy], soft_labels(np.array([0.002]), 0.01)[0])
     assert np.all(prior.soft_labels[healthy] < 0.5)
     assert np.all(prior.soft_labels[world.query_labels] > 0.5)
+
+
+def test_relative_probability_keeps_a_lesion_blurred_below_min_probability() -> None:
+    """A lesion smaller than about twice the blur peaks under min_probability: alone, that
+    threshold drops it from the map; relative_probability keeps its core."""
+    scn = tiny_scenario()
+    prior_cfg = {"source": "ct", "registration_sigma_mm": 0.0, "blur_mm": 10.0}
+    cfg = tiny_config(prior=prior_cfg)
+    world = build_world(scn, cfg)
+    plain = ct_prior(world, cfg.prior, np.random.default_rng(0))
+    assert plain.probability.max() < cfg.prior.min_probability and len(plain.rows) == 0
+    cfg2 = tiny_config(prior={**prior_cfg, "relative_probability": 0.5})
+    rel = ct_prior(world, cfg2.prior, np.random.default_rng(0))
+    tumor = np.flatnonzero(world.query_labels)
+    assert set(tumor.tolist()) <= set(rel.rows.tolist())  # the lesion reaches the map
+    q, b = world.query_points_mm, rel.probability
+    assert np.all(b[rel.rows] > cfg2.prior.base_rate)
+    for i in rel.rows[:: max(1, len(rel.rows) // 50)]:  # each row: its lesion's core
+        near = np.linalg.norm(q - q[i], axis=1) <= 20.0 + 1e-9
+        assert b[i] > 0.5 * b[near].max() - 1e-12
+    assert len(rel.rows) < 0.5 * len(q)  # not the halo
+    assert np.all(rel.soft_labels[rel.rows] > 0.5)  # above the base rate: tumor evidence
+    ep = open_episode(world, "gain-lesion", cfg2, 0, 0)
+    ep.apply_prior(rel)
+    occ, _ = ep.map.predict(world.phi[tumor])
+    assert float(np.mean(occ)) > 0.5
