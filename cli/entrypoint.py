@@ -19,6 +19,7 @@ __all__ = ["main"]
 COMMAND_MODULES = [
     "anatomap.cli.commands.evaluate",
     "anatomap.cli.commands.compare",
+    "anatomap.cli.commands.summarize",
     "anatomap.cli.commands.tune",
     "anatomap.cli.commands.serve",
     "anatomap.cli.commands.ingest",

@@ -250,3 +250,40 @@ def test_phantom_suite_generates_ingests_and_evaluates(tmp_path, capsys):
     assert [t["scenario"] for t in doc["trials"]] == [doc["config"]["scenarios"][0]["id"]]
     assert main(args) == 0
     assert "0 ingested, 1 already in" in capsys.readouterr().out
+
+
+def test_summarize_command_rerenders_an_older_run(store, tmp_path, capsys):
+    """``anatomap summarize`` recomputes a run's summary from its trials (here: a run
+    written before the CIs over scenarios existed) and rewrites its three files."""
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(tiny_config().to_dict()))
+    run_dir = tmp_path / "run"
+    argv = ["evaluate", "--store", str(store), "--starts", "2", "--methods", "ours,straight-line"]
+    argv += ["--out", str(run_dir), "--workers", "1", "--no-figures", "--config", str(cfg)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    results = run_dir / "results.json"
+    fresh = json.loads(results.read_text())
+    old = json.loads(results.read_text())
+    for p in old["summary"]["straight-line"]["paired"].values():
+        for k in [k for k in p if "scenario" in k]:
+            del p[k]  # as a run of an earlier version wrote it
+    results.write_text(json.dumps(old))
+    (run_dir / "summary.md").write_text("stale")
+    elsewhere = tmp_path / "elsewhere"
+    assert main(["summarize", str(results), "--out", str(elsewhere)]) == 0
+    assert (run_dir / "summary.md").read_text() == "stale"  # --out leaves the run alone
+    assert "CI over scenarios" in (elsewhere / "summary.md").read_text()
+    assert main(["summarize", str(run_dir)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    again = json.loads(results.read_text())
+    assert again["trials"] == fresh["trials"] and again["config"] == fresh["config"]
+    assert json.dumps(again["summary"], sort_keys=True) == json.dumps(
+        fresh["summary"], sort_keys=True
+    )
+    assert "CI over scenarios" in (run_dir / "summary.md").read_text()
+    assert (run_dir / "report.html").read_text().startswith("<!doctype html>")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"summary": {}}))
+    assert main(["summarize", str(bad)]) == 2
+    assert f"{bad}: not a results.json" in capsys.readouterr().err
