@@ -236,6 +236,18 @@ class MapConfig(_Section):
         "noiseless sensor (the median number of 2 mm looks an observed point got under "
         "per-look, measured on synthetic layouts).",
     )
+    positive_weight: float = Field(
+        1.0,
+        ge=1.0,
+        le=100.0,
+        description="Class weight of tumor evidence: a look's weight is multiplied by "
+        "1 + (positive_weight − 1) · y for its soft label y (a noiseless tumor reading: "
+        "positive_weight; a healthy one: 1). Tumor tissue is ~1 % of an organ, and the "
+        "kernel smoothing of a logistic map lets a small lesion's few tumor readings be "
+        "outvoted by the healthy ones around it (a lesion read as tumor at every lattice "
+        "point can stay at occupancy 0.02–0.10); weighting the rare class is the usual "
+        "remedy of imbalanced logistic regression. 1: unweighted (the paper).",
+    )
     reference_step_mm: float = Field(
         2.0,
         gt=0.0,
@@ -559,7 +571,7 @@ class PriorConfig(_Section):
         "receive a pseudo-observation; the rest keep the map's uninformed prior.",
     )
     relative_probability: float = Field(
-        0.0,
+        0.5,
         ge=0.0,
         lt=1.0,
         description="Also give a pseudo-observation to a lattice point whose CT probability "

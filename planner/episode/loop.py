@@ -476,6 +476,9 @@ class Episode:
         - ``per-point``: noiseless sensor: a point's first look ever, weight
           ``evidence_weight`` (re-seeing adds nothing; the step does not matter); noisy
           sensor: as ``per-mm`` (a single noisy look is not a point's truth).
+
+        Each weight is then multiplied by ``1 + (map.positive_weight − 1) · label``, the
+        class weight of tumor evidence (1 by default: unweighted).
         """
         m = self.config.map
         mode = self._evidence_mode()
@@ -483,12 +486,17 @@ class Episode:
         if first_only:
             ids, labels = first_looks(seen, readings, self.observed, self._first_scratch)
             w = m.evidence_weight if mode == "per-point" else 1.0
-            return ids, labels, np.full(len(ids), w)
-        if mode == "per-look":
-            return seen, readings, np.ones(len(seen))
-        if travel_mm is None:
-            travel_mm = np.full(len(seen), self.config.planner.step_mm)
-        return seen, readings, np.asarray(travel_mm, dtype=np.float64) / m.reference_step_mm
+            weights = np.full(len(ids), w)
+        elif mode == "per-look":
+            ids, labels, weights = seen, readings, np.ones(len(seen))
+        else:
+            if travel_mm is None:
+                travel_mm = np.full(len(seen), self.config.planner.step_mm)
+            ids, labels = seen, readings
+            weights = np.asarray(travel_mm, dtype=np.float64) / m.reference_step_mm
+        if m.positive_weight != 1.0:  # class weight of tumor evidence (map.positive_weight)
+            weights = weights * (1.0 + (m.positive_weight - 1.0) * labels)
+        return ids, labels, weights
 
     def update_map(self) -> int:
         """Feed the map what was sensed since the last update; returns the look count.

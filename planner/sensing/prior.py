@@ -19,7 +19,10 @@ lattice (mm):
    ``false_lesion_diameter_mm`` centred on random organ lattice points are added.
 3. **Soft labels**: the occupancy blurred by a Gaussian of ``blur_mm`` (default: σ, the
    expected registration error; at least half a lattice spacing) is the CT's tumor
-   probability b; on the lattice points where b exceeds ``min_probability`` it enters the map as the
+   probability b; on the lattice points where b exceeds ``min_probability`` (or exceeds
+   both the base rate and ``relative_probability`` of the highest b within twice the blur,
+   so that a lesion smaller than about twice the blur, whose blurred peak is under
+   ``min_probability``, still shows) it enters the map as the
    soft label ``σ(logit b − logit ρ)`` (ρ = ``prior.base_rate``; :func:`soft_labels`),
    as pseudo-observations of weight ``prior.confidence``
    (:meth:`~anatomap.planner.episode.loop.Episode.apply_prior`). Tissue the CT shows

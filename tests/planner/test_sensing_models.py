@@ -298,11 +298,11 @@ def test_relative_probability_keeps_a_lesion_blurred_below_min_probability() -> 
     threshold drops it from the map; relative_probability keeps its core."""
     scn = tiny_scenario()
     prior_cfg = {"source": "ct", "registration_sigma_mm": 0.0, "blur_mm": 10.0}
-    cfg = tiny_config(prior=prior_cfg)
+    cfg = tiny_config(prior={**prior_cfg, "relative_probability": 0.0})
     world = build_world(scn, cfg)
     plain = ct_prior(world, cfg.prior, np.random.default_rng(0))
     assert plain.probability.max() < cfg.prior.min_probability and len(plain.rows) == 0
-    cfg2 = tiny_config(prior={**prior_cfg, "relative_probability": 0.5})
+    cfg2 = tiny_config(prior=prior_cfg)  # relative_probability 0.5, the default
     rel = ct_prior(world, cfg2.prior, np.random.default_rng(0))
     tumor = np.flatnonzero(world.query_labels)
     assert set(tumor.tolist()) <= set(rel.rows.tolist())  # the lesion reaches the map
@@ -317,3 +317,23 @@ def test_relative_probability_keeps_a_lesion_blurred_below_min_probability() -> 
     ep.apply_prior(rel)
     occ, _ = ep.map.predict(world.phi[tumor])
     assert float(np.mean(occ)) > 0.5
+
+
+def test_positive_weight_is_the_class_weight_of_tumor_evidence() -> None:
+    scn = tiny_scenario()
+    readings = np.array([1.0, 0.0, 0.5])
+    out = {}
+    for k in (1.0, 10.0):
+        for evidence in ("per-point", "per-look"):
+            cfg = tiny_config(map={"positive_weight": k, "evidence": evidence})
+            ep = open_episode(build_world(scn, cfg), "ours", cfg, 0, 0)
+            seen = np.flatnonzero(~ep.observed)[:3].astype(np.int64)  # not seen yet
+            ids, labels, w = ep.look_weights(seen, readings)
+            np.testing.assert_array_equal(ids, seen)
+            np.testing.assert_array_equal(labels, readings)
+            out[k, evidence] = w
+    for evidence in ("per-point", "per-look"):
+        # a tumor reading weighs k times as much, a healthy one the same, a soft one between
+        np.testing.assert_allclose(out[10.0, evidence] / out[1.0, evidence], [10.0, 1.0, 5.5])
+    np.testing.assert_allclose(out[1.0, "per-point"], [25.0, 25.0, 25.0])
+    assert preset("paper").map.positive_weight == 1.0
