@@ -35,6 +35,7 @@ detection measure do not see it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -164,31 +165,40 @@ def ct_prior(world: World, config: PriorConfig, rng: np.random.Generator) -> CtP
 def _blur_on_lattice(world: World, values: NDArray[np.bool_], sigma_mm: float) -> NDArray:
     """A Gaussian blur (σ mm) of per-point ``values`` over the world lattice (points
     outside the query lattice count as 0), read back at the query points."""
-    lat = world.lattice
-    ids = lat.ids
-    grid = np.zeros(ids.shape)
-    inside = ids >= 0
-    grid[inside] = values[ids[inside]].astype(np.float64)
-    blurred = ndimage.gaussian_filter(grid, sigma_mm / lat.spacing_mm, mode="constant")
-    out = np.zeros(len(values))
-    out[ids[inside]] = np.clip(blurred[inside], 0.0, 1.0)
-    return out
+    sigma = sigma_mm / world.lattice.spacing_mm
+    blurred = _filter_on_lattice(
+        world,
+        values.astype(np.float64),
+        lambda g: ndimage.gaussian_filter(g, sigma, mode="constant"),
+    )
+    return np.clip(blurred, 0.0, 1.0)
 
 
 def _peak_on_lattice(world: World, values: NDArray[np.float64], radius_mm: float) -> NDArray:
     """The highest of per-point ``values`` within ``radius_mm`` (a ball on the world
     lattice; points outside the query lattice count as 0), read back at the query points."""
-    lat = world.lattice
-    ids = lat.ids
-    grid = np.zeros(ids.shape)
-    inside = ids >= 0
-    grid[inside] = values[ids[inside]]
-    r = max(1, int(radius_mm / lat.spacing_mm))
+    r = max(1, int(radius_mm / world.lattice.spacing_mm))
     ax = np.arange(-r, r + 1)
     ball = (ax[:, None, None] ** 2 + ax[None, :, None] ** 2 + ax[None, None, :] ** 2) <= r * r
-    peak = ndimage.maximum_filter(grid, footprint=ball, mode="constant")
+    return _filter_on_lattice(
+        world, values, lambda g: ndimage.maximum_filter(g, footprint=ball, mode="constant")
+    )
+
+
+def _filter_on_lattice(
+    world: World,
+    values: NDArray[np.float64],
+    image_filter: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+) -> NDArray[np.float64]:
+    """``image_filter`` of per-point ``values`` laid on the world lattice's grid (points
+    outside the query lattice are 0), read back at the query points."""
+    ids = world.lattice.ids
+    inside = ids >= 0
+    grid = np.zeros(ids.shape)
+    grid[inside] = values[ids[inside]]
+    filtered = image_filter(grid)
     out = np.zeros(len(values))
-    out[ids[inside]] = peak[inside]
+    out[ids[inside]] = filtered[inside]
     return out
 
 
