@@ -14,10 +14,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage, sparse
 
+from anatomap.planner.geometry.cone import lattice_ball
 from anatomap.planner.mapping.information import unobserved_weights
 from anatomap.planner.sensing.world import SensingGeometry
 
-__all__ = ["hideable_points", "map_stop_measures", "prior_stop_measures"]
+__all__ = ["dilate_points", "hideable_points", "map_stop_measures", "prior_stop_measures"]
 
 
 def map_stop_measures(
@@ -63,22 +64,13 @@ def hideable_points(
     -------
     (Q,) bool — the opening, restricted to the query points.
     """
-    ids = world.lattice.ids
-    unobserved = _on_grid(ids, ~np.asarray(observed, dtype=bool))
     ball = lattice_ball(radius_mm / world.lattice.spacing_mm)
-    centres = ndimage.binary_erosion(unobserved, structure=ball, border_value=0)
-    opening = ndimage.binary_dilation(centres, structure=ball) & unobserved
-    out = np.zeros(len(observed), dtype=bool)
-    out[ids[opening]] = True
-    return out
 
+    def opening(unobserved: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        centres = ndimage.binary_erosion(unobserved, structure=ball, border_value=0)
+        return np.asarray(ndimage.binary_dilation(centres, structure=ball) & unobserved)
 
-def lattice_ball(r: float) -> NDArray[np.bool_]:
-    """The lattice offsets within ``r`` cells of the centre (a structuring element)."""
-    k = int(np.floor(r + 1e-9))
-    g = np.arange(-k, k + 1)
-    x, y, z = np.meshgrid(g, g, g, indexing="ij")
-    return np.asarray(x**2 + y**2 + z**2 <= r**2 + 1e-9)
+    return np.asarray(world.lattice.filter_points(~np.asarray(observed, dtype=bool), opening))
 
 
 def dilate_points(
@@ -86,23 +78,13 @@ def dilate_points(
 ) -> NDArray[np.bool_]:
     """Query points within ``radius_mm`` of a marked one (``points``: (Q,) bool), by a
     dilation of the lattice grid with a ball (the same element as :func:`hideable_points`)."""
-    ids = world.lattice.ids
-    grid = _on_grid(ids, np.asarray(points, dtype=bool))
-    near = ndimage.binary_dilation(
-        grid, structure=lattice_ball(radius_mm / world.lattice.spacing_mm)
+    ball = lattice_ball(radius_mm / world.lattice.spacing_mm)
+    return np.asarray(
+        world.lattice.filter_points(
+            np.asarray(points, dtype=bool),
+            lambda grid: ndimage.binary_dilation(grid, structure=ball),
+        )
     )
-    out = np.zeros(len(points), dtype=bool)
-    out[ids[near & (ids >= 0)]] = True
-    return out
-
-
-def _on_grid(ids: NDArray[np.int64], values: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    """Per-query-point ``values`` laid out on the lattice grid (False off the lattice:
-    outside the organ or out of every cone's reach)."""
-    valid = ids >= 0
-    grid = np.zeros(ids.shape, dtype=bool)
-    grid[valid] = values[ids[valid]]
-    return grid
 
 
 def prior_stop_measures(

@@ -12,7 +12,9 @@ ground-truth volume.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,7 +25,7 @@ from anatomap.planner.caching import BALL_OFFSETS_CACHE_SIZE, BoundedCache
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.kernels import cone_lattice_hits
 
-__all__ = ["Cone"]
+__all__ = ["Cone", "LatticeIndex", "lattice_ball"]
 
 
 @dataclass(frozen=True)
@@ -169,6 +171,21 @@ class LatticeIndex:
         self._offsets[radius_mm] = out
         return out
 
+    def filter_points(
+        self,
+        values: NDArray[Any],
+        image_filter: Callable[[NDArray[Any]], NDArray[Any]],
+    ) -> NDArray[Any]:
+        """``image_filter`` of per-point ``values`` ((Q,), in id order) laid out on the
+        lattice grid, 0 / False in the cells without a point, read back at the points."""
+        valid = self.ids >= 0
+        grid = np.zeros(self.ids.shape, dtype=values.dtype)
+        grid[valid] = values[self.ids[valid]]
+        filtered = image_filter(grid)
+        out = np.zeros(len(values), dtype=filtered.dtype)
+        out[self.ids[valid]] = filtered[valid]
+        return out
+
     def cone_points(
         self, cone: Cone, apexes_mm: NDArray[np.floating], axes: NDArray[np.floating]
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -205,3 +222,11 @@ class LatticeIndex:
         )
         m.sort_indices()
         return m
+
+
+def lattice_ball(r: float) -> NDArray[np.bool_]:
+    """The lattice offsets within ``r`` cells of the centre (a structuring element)."""
+    k = int(np.floor(r + 1e-9))
+    g = np.arange(-k, k + 1)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    return np.asarray(x**2 + y**2 + z**2 <= r**2 + 1e-9)

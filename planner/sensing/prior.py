@@ -35,7 +35,6 @@ detection measure do not see it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +43,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from anatomap.planner.config import PriorConfig
+from anatomap.planner.geometry.cone import lattice_ball
 from anatomap.planner.scenario import LABEL_TUMOR
 from anatomap.planner.sensing.world import World
 
@@ -166,40 +166,20 @@ def _blur_on_lattice(world: World, values: NDArray[np.bool_], sigma_mm: float) -
     """A Gaussian blur (σ mm) of per-point ``values`` over the world lattice (points
     outside the query lattice count as 0), read back at the query points."""
     sigma = sigma_mm / world.lattice.spacing_mm
-    blurred = _filter_on_lattice(
-        world,
-        values.astype(np.float64),
-        lambda g: ndimage.gaussian_filter(g, sigma, mode="constant"),
+    blurred = world.lattice.filter_points(
+        values.astype(np.float64), lambda g: ndimage.gaussian_filter(g, sigma, mode="constant")
     )
     return np.clip(blurred, 0.0, 1.0)
 
 
 def _peak_on_lattice(world: World, values: NDArray[np.float64], radius_mm: float) -> NDArray:
-    """The highest of per-point ``values`` within ``radius_mm`` (a ball on the world
-    lattice; points outside the query lattice count as 0), read back at the query points."""
-    r = max(1, int(radius_mm / world.lattice.spacing_mm))
-    ax = np.arange(-r, r + 1)
-    ball = (ax[:, None, None] ** 2 + ax[None, :, None] ** 2 + ax[None, None, :] ** 2) <= r * r
-    return _filter_on_lattice(
-        world, values, lambda g: ndimage.maximum_filter(g, footprint=ball, mode="constant")
+    """The highest of per-point ``values`` within ``radius_mm`` (a ball of whole cells on
+    the world lattice; points outside the query lattice count as 0), read back at the
+    query points."""
+    ball = lattice_ball(max(1, int(radius_mm / world.lattice.spacing_mm)))
+    return world.lattice.filter_points(
+        values, lambda g: ndimage.maximum_filter(g, footprint=ball, mode="constant")
     )
-
-
-def _filter_on_lattice(
-    world: World,
-    values: NDArray[np.float64],
-    image_filter: Callable[[NDArray[np.float64]], NDArray[np.float64]],
-) -> NDArray[np.float64]:
-    """``image_filter`` of per-point ``values`` laid on the world lattice's grid (points
-    outside the query lattice are 0), read back at the query points."""
-    ids = world.lattice.ids
-    inside = ids >= 0
-    grid = np.zeros(ids.shape)
-    grid[inside] = values[ids[inside]]
-    filtered = image_filter(grid)
-    out = np.zeros(len(values))
-    out[ids[inside]] = filtered[inside]
-    return out
 
 
 def soft_labels(probability: NDArray[np.float64], base_rate: float) -> NDArray[np.float64]:

@@ -273,8 +273,11 @@ def test_lookahead_episode_reaches_the_target():
 def _block_world(shape=(7, 7, 7), spacing=4.0):
     from types import SimpleNamespace
 
+    from anatomap.planner.geometry.cone import LatticeIndex
+
     ids = np.arange(int(np.prod(shape))).reshape(shape)
-    return SimpleNamespace(lattice=SimpleNamespace(ids=ids, spacing_mm=spacing)), ids
+    lattice = LatticeIndex(np.zeros(3), spacing, ids)
+    return SimpleNamespace(lattice=lattice), ids
 
 
 def test_hideable_points_hand_worked():
@@ -302,7 +305,7 @@ def test_hideable_points_hand_worked():
     # Cells outside the lattice (id -1) count as sensed.
     ids2 = ids.copy()
     ids2[3, 3, 3] = -1
-    world.lattice.ids = ids2
+    world.lattice = type(world.lattice)(world.lattice.origin_mm, world.lattice.spacing_mm, ids2)
     obs2 = np.zeros(q, bool)
     assert not hideable_points(world, obs2, 4.0)[ids[3, 3, 3]]
 
