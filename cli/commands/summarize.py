@@ -33,9 +33,7 @@ def run(args: argparse.Namespace) -> int:
     from anatomap.cli.commands.compare import load_results
     from anatomap.planner.errors import ConfigError
     from anatomap.planner.evaluation import summarize
-    from anatomap.planner.evaluation.html_report import write_html_report
-    from anatomap.planner.evaluation.report import write_summary
-    from anatomap.planner.evaluation.sweep import write_json_atomic
+    from anatomap.planner.evaluation.sweep import write_run
 
     src = Path(args.run)
     path = src / "results.json" if src.is_dir() else src
@@ -48,10 +46,6 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         raise ConfigError(f"{path}: trials of methods its config does not list: {missing}")
     doc["summary"] = summarize(doc["trials"], methods)
-    out = Path(args.out) if args.out else path.parent
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "results.json", doc)
-    write_summary(out / "summary.md", doc)
-    write_html_report(out / "report.html", doc)
-    print(f"wrote {out / 'results.json'}, {out / 'summary.md'}, {out / 'report.html'}")
+    written = write_run(Path(args.out) if args.out else path.parent, doc)
+    print("wrote " + ", ".join(str(p) for p in written))
     return 0

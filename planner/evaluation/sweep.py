@@ -55,6 +55,7 @@ __all__ = [
     "summarize",
     "trial_seed",
     "write_json_atomic",
+    "write_run",
 ]
 
 
@@ -321,17 +322,27 @@ def run_evaluation(
         from anatomap.planner.evaluation import report
 
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out / "results.json", doc)
-        report.write_summary(out / "summary.md", doc)
-        from anatomap.planner.evaluation.html_report import write_html_report
-
-        write_html_report(out / "report.html", doc)
+        written = write_run(out, doc)
         if figures:
             report.write_figures(out, doc, sources, config, figure_trial, figure_occupancy)
         if log:
-            log(f"wrote {out / 'results.json'}, {out / 'summary.md'}, {out / 'report.html'}")
+            log("wrote " + ", ".join(str(p) for p in written))
     return doc
+
+
+def write_run(out_dir: str | os.PathLike[str], doc: dict[str, Any]) -> list[Path]:
+    """Write a run's ``results.json``, ``summary.md`` and ``report.html`` to ``out_dir``
+    (created if needed), each atomically; returns their paths."""
+    from anatomap.planner.evaluation import report
+    from anatomap.planner.evaluation.html_report import write_html_report
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "results.json", out / "summary.md", out / "report.html"]
+    write_json_atomic(paths[0], doc)
+    report.write_summary(paths[1], doc)
+    write_html_report(paths[2], doc)
+    return paths
 
 
 def _describe(src: ScenarioSource) -> dict[str, Any]:
