@@ -183,16 +183,21 @@ class JobStore:
         os.fdatasync(fd)
 
     def _wal_fd(self, wal: Path) -> int:
-        """An open descriptor of the current WAL file (kept open: a sync may be using it)."""
+        """An open descriptor of the current WAL file (kept open: a sync may be using it).
+        One ``stat`` when the file is known; a new file is opened, and the descriptor is
+        keyed by the inode it actually opened, so a WAL replaced between the ``stat`` and
+        the ``open`` is still the one synced."""
         inode = os.stat(wal).st_ino
         with self._sync_lock:
             fd = self._wal_fds.get(inode)
             if fd is not None:
                 return fd
             fd = os.open(wal, os.O_RDONLY)
-            if os.fstat(fd).st_ino != inode:  # replaced between the stat and the open
+            inode = os.fstat(fd).st_ino
+            known = self._wal_fds.get(inode)
+            if known is not None:
                 os.close(fd)
-                raise FileNotFoundError(wal)
+                return known
             dir_fd = os.open(self.path.parent, os.O_RDONLY)
             try:
                 os.fsync(dir_fd)  # the new WAL file's name is durable too
@@ -200,7 +205,6 @@ class JobStore:
                 os.close(dir_fd)
             self._wal_fds[inode] = fd
             return fd
-        os.fdatasync(fd)
 
     @contextmanager
     def _transaction(self, *, durable: bool = True) -> Iterator[sqlite3.Connection]:

@@ -332,6 +332,41 @@ def test_store_sync_fdatasyncs_the_wal_and_its_folder_once(tmp_path, monkeypatch
         assert full.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == BACKSTOP_PAGES
 
 
+def test_store_sync_syncs_the_wal_it_opened_even_if_replaced_after_its_stat(
+    tmp_path, monkeypatch
+) -> None:
+    """The race between sync's stat and its open: the stat saw another file (here: the
+    inode of the database file), the open gets the real WAL; the WAL is still synced."""
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    with store.write_transaction(synced=False) as db:
+        db.execute(
+            "INSERT INTO jobs (id, kind, state, params, created_at) "
+            "VALUES ('a', 's', 'queued', '{}', 0)"
+        )
+    import anatomap.service.jobstore as jobstore_module
+
+    stale = os.stat(store.path)  # what the stat saw: a file the WAL then replaced
+    real_stat = os.stat
+
+    def stat(path: Any, *args: Any, **kwargs: Any) -> Any:
+        return stale if str(path).endswith("-wal") else real_stat(path, *args, **kwargs)
+
+    monkeypatch.setattr(jobstore_module.os, "stat", stat)
+    synced: list[str] = []
+    real_fdatasync = os.fdatasync
+
+    def fdatasync(fd: int) -> None:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real_fdatasync(fd)
+
+    monkeypatch.setattr(os, "fdatasync", fdatasync)
+    store.sync()
+    wal = str(store.path) + "-wal"
+    assert synced == [wal]
+    monkeypatch.undo()
+    assert set(store._wal_fds) == {os.stat(wal).st_ino}  # keyed by the file it opened
+
+
 def test_outcomes_are_committed_in_the_writers_batches(tmp_path) -> None:
     writer, store, _, _ = _writer(tmp_path)
     writer.start()
