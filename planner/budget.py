@@ -40,7 +40,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.config import REPLAN_FIELDS, EpisodeConfig
 from anatomap.planner.errors import ConfigError
 
 __all__ = [
@@ -66,16 +66,8 @@ _CG_ITERS = 50
 #: Bytes the interpreter, numpy/scipy and the scenario take before any of the above.
 _BASE_BYTES = 400e6
 
+
 #: The replanning distance each built-in method uses (config path → field name).
-_REPLAN_FIELD = {
-    "gain-rate": "methods.gain_rate.replan_mm",
-    "gain-lookahead": "methods.gain_lookahead.replan_mm",
-    "gain-hideable": "methods.gain_hideable.replan_mm",
-    "boustrophedon": "methods.boustrophedon.replan_mm",
-    "gain-lesion": "methods.gain_lesion.replan_mm",
-}
-
-
 def _mul(*xs: float) -> float:
     """Product saturating at ``inf`` (never raises OverflowError)."""
     out = 1.0
@@ -181,14 +173,14 @@ def _ball_cells(r_cells: float) -> float:
 
 def _replan(config: EpisodeConfig, method: str) -> tuple[float, str]:
     """The replanning distance ``method`` executes per iteration, and its field."""
-    name = _REPLAN_FIELD.get(method)
-    if name is not None:
-        section, sub, key = name.split(".")
-        value = getattr(getattr(getattr(config, section), sub), key)
-        if value is not None:
-            return float(value), name
-    if method == "ours-noreplan":  # the whole path: bounded by the length budget
+    path = REPLAN_FIELDS.get(method, ("planner", "replan_mm"))  # a plugin: the shared one
+    if path is None:  # never replans: the whole path, bounded by the length budget
         return float(config.stop.max_length_mm), "stop.max_length_mm"
+    value: Any = config
+    for part in path:
+        value = getattr(value, part)
+    if value is not None:
+        return float(value), ".".join(path)
     return float(config.planner.replan_mm), "planner.replan_mm"
 
 

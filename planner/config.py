@@ -33,6 +33,7 @@ from anatomap.planner.geometry.cone import Cone
 __all__ = [
     "METHODS",
     "PRESETS",
+    "REPLAN_FIELDS",
     "BoustrophedonConfig",
     "EpisodeConfig",
     "GainHideableConfig",
@@ -70,6 +71,25 @@ METHODS = (
     "gain-hideable",
     "gain-lesion",
 )
+
+_SHARED_REPLAN = ("planner", "replan_mm")
+
+#: Built-in method → the config field holding its replanning threshold (a path through
+#: the sections); None: the method never replans. A method's own field left null falls
+#: back to planner.replan_mm. Read by the work estimate and by ``anatomap tune``.
+REPLAN_FIELDS: dict[str, tuple[str, ...] | None] = {
+    "ours": _SHARED_REPLAN,
+    "ours-noreplan": None,
+    "straight-line": _SHARED_REPLAN,
+    "astar-distance": _SHARED_REPLAN,
+    "dijkstra-ei": _SHARED_REPLAN,
+    "oracle": _SHARED_REPLAN,
+    "boustrophedon": ("methods", "boustrophedon", "replan_mm"),
+    "gain-rate": ("methods", "gain_rate", "replan_mm"),
+    "gain-lookahead": ("methods", "gain_lookahead", "replan_mm"),
+    "gain-hideable": ("methods", "gain_hideable", "replan_mm"),
+    "gain-lesion": ("methods", "gain_lesion", "replan_mm"),
+}
 
 #: Largest hinge count of the map (the paper's is 3468 = 17 × 17 × 12): the coupled
 #: update's sparse precision and CG scale with it.

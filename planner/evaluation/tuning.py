@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.config import REPLAN_FIELDS, EpisodeConfig
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.evaluation import ScenarioSource, run_chunk
 
@@ -38,25 +38,6 @@ __all__ = [
 #: The paper's grids (λ in mm units: the paper's 70 is 7000 here).
 DEFAULT_LAMBDAS: tuple[float, ...] = (0, 10, 100, 1000, 7000, 70000)
 DEFAULT_THRESHOLDS_MM: tuple[float, ...] = (20, 40, 60, 100, 150)
-
-_SHARED = ("planner", "replan_mm")
-
-#: Built-in method → the config field holding its replanning threshold (a path through
-#: the sections); None: the method never replans.
-REPLAN_FIELDS: dict[str, tuple[str, ...] | None] = {
-    "ours": _SHARED,
-    "ours-noreplan": None,
-    "straight-line": _SHARED,
-    "astar-distance": _SHARED,
-    "dijkstra-ei": _SHARED,
-    "oracle": _SHARED,
-    # null falls back to planner.replan_mm; setting it always takes effect
-    "boustrophedon": ("methods", "boustrophedon", "replan_mm"),
-    "gain-rate": ("methods", "gain_rate", "replan_mm"),
-    "gain-lookahead": ("methods", "gain_lookahead", "replan_mm"),
-    "gain-hideable": ("methods", "gain_hideable", "replan_mm"),
-    "gain-lesion": ("methods", "gain_lesion", "replan_mm"),
-}
 
 
 def replan_field(method: str) -> tuple[str, ...] | None:
