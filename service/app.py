@@ -93,6 +93,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await dispatcher.stop()  # then: running jobs are re-queued as before
             await asyncio.to_thread(session_host.stop)
             await asyncio.to_thread(checkpointer.stop)
+            store.close()  # the WAL descriptors kept for syncs
 
     app = FastAPI(
         title="anatomap",

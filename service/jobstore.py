@@ -182,6 +182,15 @@ class JobStore:
             return
         os.fdatasync(fd)
 
+    def close(self) -> None:
+        """Close the WAL descriptors that :meth:`sync` keeps open (the service calls it
+        at shutdown, after its last sync; idempotent). Connections are per call and
+        need no closing."""
+        with self._sync_lock:
+            fds, self._wal_fds = list(self._wal_fds.values()), {}
+        for fd in fds:
+            os.close(fd)
+
     def _wal_fd(self, wal: Path) -> int:
         """An open descriptor of the current WAL file (kept open: a sync may be using it).
         One ``stat`` when the file is known; a new file is opened, and the descriptor is

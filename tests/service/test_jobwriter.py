@@ -367,6 +367,27 @@ def test_store_sync_syncs_the_wal_it_opened_even_if_replaced_after_its_stat(
     assert set(store._wal_fds) == {os.stat(wal).st_ino}  # keyed by the file it opened
 
 
+def test_store_close_releases_the_wal_descriptors(tmp_path) -> None:
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    with store.write_transaction(synced=False) as db:
+        db.execute(
+            "INSERT INTO jobs (id, kind, state, params, created_at) "
+            "VALUES ('a', 's', 'queued', '{}', 0)"
+        )
+    store.sync()
+    (fd,) = store._wal_fds.values()
+    assert os.readlink(f"/proc/self/fd/{fd}") == str(store.path) + "-wal"
+    store.close()
+    assert store._wal_fds == {}
+    assert not os.path.exists(f"/proc/self/fd/{fd}") or (
+        os.readlink(f"/proc/self/fd/{fd}") != str(store.path) + "-wal"
+    )
+    store.close()  # idempotent
+    store.sync()  # and the store still works: the next sync opens the WAL again
+    assert len(store._wal_fds) == 1
+    store.close()
+
+
 def test_outcomes_are_committed_in_the_writers_batches(tmp_path) -> None:
     writer, store, _, _ = _writer(tmp_path)
     writer.start()
