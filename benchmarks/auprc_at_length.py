@@ -1,0 +1,222 @@
+"""AUPRC at equal arc length: is a shorter planner's map worse per centimetre sensed?
+
+The evaluation scores each map when the oracle stop ends its episode, at the arc length
+where 95 % of the tumor points have been sensed. A planner that gets there sooner has
+sensed less tissue when it is scored, so its AUPRC is lower even if every centimetre it
+drove taught the map as much as the reference's did. This benchmark separates the two.
+
+For every trial (the same scenarios, starts and seeds as ``anatomap evaluate``), it runs
+method A and method B past their own stop, each to the longer of the two stopping
+lengths, recording the map's AUPRC at every iteration (after the iteration's map update,
+over the scenario's evaluation points, as the episode scores it). It then compares
+
+- ``at_a``: both maps at A's stopping length (A's own score vs B's map at that length);
+- ``at_b``: both maps at B's stopping length;
+
+as paired mean differences (B − A) with BCa bootstrap 95 % CIs and win / loss counts,
+over the trials both methods reached. Before its stop every episode is the evaluation's
+own (the stop only ends the loop), so each method's AUPRC at its stop is the one
+``anatomap evaluate`` reports, up to the last partial segment (the evaluation also
+absorbs the readings sensed after the final map update).
+
+    python benchmarks/auprc_at_length.py --run RUN/results.json   # that run's trials
+    python benchmarks/auprc_at_length.py --store STORE --seed 11 --starts 10
+    python benchmarks/auprc_at_length.py --synthetic --layouts 30 --seed 1 --starts 10
+
+With ``--run``, the scenarios, starts, seed and episode config are the run's, and each
+method's stopping length is checked against the one the run recorded (the largest
+difference is printed: 0 when the episodes are the run's own).
+
+The last line of output is JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.episode.loop import open_episode, start_vertex_for
+from anatomap.planner.evaluation.stats import mean_ci
+from anatomap.planner.evaluation.sweep import (
+    ScenarioSource,
+    StoredSource,
+    SyntheticSource,
+    trial_seed,
+)
+from anatomap.planner.metrics import auprc
+from anatomap.planner.scenario.store import list_scenarios, scenario_dir
+from anatomap.planner.sensing.world import World, build_world
+
+
+def _curve(
+    world: World, method: str, cfg: EpisodeConfig, start: int, seed: int, until_mm: float
+) -> tuple[float | None, list[tuple[float, float]]]:
+    """(arc length at the 95 % crossing or None, [(arc length, AUPRC) per iteration]).
+
+    The episode runs past its target stop until its length reaches ``until_mm``
+    (or its own length / iteration budget, or it is stuck)."""
+    ep = open_episode(world, method, cfg, start, seed)
+    labels = world.scenario.anatomy.eval_labels
+    curve: list[tuple[float, float]] = []
+    while True:
+        if ep.plan() is None:
+            break
+        occ, _ = ep.map.predict(world.eval_phi)
+        curve.append((float(ep.length_mm), auprc(labels, occ)))
+        ep.advance()
+        if ep.stop_reason == "target":
+            ep.stop_reason = ""  # keep going: the comparison needs the longer length
+        if ep.stop_reason or (ep.crossed_at is not None and ep.length_mm >= until_mm):
+            break
+    ep.update_map()
+    occ, _ = ep.map.predict(world.eval_phi)
+    curve.append((float(ep.length_mm), auprc(labels, occ)))
+    return ep.crossed_at, curve
+
+
+def _at(curve: list[tuple[float, float]], length_mm: float) -> float:
+    """The map's AUPRC as it stood at ``length_mm``: the last record at or before it."""
+    value = math.nan
+    for arc, au in curve:
+        if arc <= length_mm + 1e-9:
+            value = au
+        else:
+            break
+    return value
+
+
+def run_trial(
+    source: ScenarioSource, j: int, methods: tuple[str, str], config: dict[str, Any], seed: int
+) -> dict[str, Any]:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        scenario = source.load()
+        cfg = EpisodeConfig.from_dict(config)
+        world = build_world(scenario, cfg)
+        s = trial_seed(seed, scenario.id, j)
+        start = start_vertex_for(scenario, s)
+        a, b = methods
+        la, ca = _curve(world, a, cfg, start, s, 0.0)
+        lb, cb = _curve(world, b, cfg, start, s, la if la is not None else 0.0)
+        if la is not None and lb is not None and lb > la:
+            la, ca = _curve(world, a, cfg, start, s, lb)
+        rec: dict[str, Any] = {"scenario": scenario.id, "start_index": j, "seed": s}
+        rec.update(len_a=la, len_b=lb)
+        if la is not None and lb is not None:
+            rec.update(
+                a_at_a=_at(ca, la), b_at_a=_at(cb, la), a_at_b=_at(ca, lb), b_at_b=_at(cb, lb)
+            )
+        return rec
+
+
+def _paired(rows: list[dict[str, Any]], ka: str, kb: str) -> dict[str, Any]:
+    x = np.asarray([r[kb] - r[ka] for r in rows if math.isfinite(r[kb] - r[ka])])
+    m = mean_ci(x)
+    return {
+        "n": m["n"],
+        "diff": m["mean"],
+        "ci_low": m["ci_low"],
+        "ci_high": m["ci_high"],
+        "b_higher": int(np.sum(x > 0)),
+        "b_lower": int(np.sum(x < 0)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--run", help="an evaluation's results.json: its trials and config")
+    src.add_argument("--store", help="scenario store (every scenario in it)")
+    src.add_argument("--synthetic", action="store_true", help="synthetic layouts")
+    ap.add_argument("--layouts", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=0, help="the suite's seed (not with --run)")
+    ap.add_argument("--starts", type=int, default=10)
+    ap.add_argument("--methods", default="ours,gain-lesion", help="A,B (B is compared to A)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", help="also write the per-trial rows and summary here (JSON)")
+    args = ap.parse_args(argv)
+    a, b = args.methods.split(",")
+    recorded: dict[tuple[str, int, str], float] = {}
+    config = EpisodeConfig().to_dict()
+    sources: list[ScenarioSource]
+    if args.run:
+        with open(args.run, encoding="utf-8") as fh:
+            run = json.load(fh)
+        cfg = run["config"]
+        sources = [
+            SyntheticSource(layout=int(d["layout"]), seed=int(d["seed"]))
+            if d["kind"] == "synthetic"
+            else StoredSource(str(d["path"]))
+            for d in cfg["scenarios"]
+        ]
+        args.starts, args.seed, config = int(cfg["starts"]), int(cfg["seed"]), cfg["episode"]
+        for t in run["trials"]:
+            if t["method"] in (a, b) and t["reached"]:
+                recorded[(t["scenario"], int(t["start_index"]), t["method"])] = t["arc_length_mm"]
+    elif args.synthetic:
+        sources = [SyntheticSource(layout=k, seed=args.seed) for k in range(args.layouts)]
+    else:
+        ids = [m["id"] for m in list_scenarios(args.store)]
+        sources = [StoredSource(str(scenario_dir(args.store, i))) for i in ids]
+    jobs = [(s, j) for s in sources for j in range(args.starts)]
+    t0 = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(args.workers) as pool:
+        futures = [pool.submit(run_trial, s, j, (a, b), config, args.seed) for s, j in jobs]
+        for k, f in enumerate(futures, 1):
+            rows.append(f.result())
+            print(f"\r{k}/{len(jobs)} trials", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    if recorded:
+        diffs = [
+            abs(r[f"len_{x}"] - recorded[(r["scenario"], r["start_index"], m)])
+            for r in rows
+            for x, m in (("a", a), ("b", b))
+            if r[f"len_{x}"] is not None and (r["scenario"], r["start_index"], m) in recorded
+        ]
+        print(
+            f"stopping lengths against {args.run}: {len(diffs)} compared, "
+            f"largest difference {max(diffs, default=float('nan')):.3g} mm"
+        )
+    both = [r for r in rows if r["len_a"] is not None and r["len_b"] is not None]
+    ratio = sum(r["len_b"] for r in both) / sum(r["len_a"] for r in both)
+    summary = {
+        "methods": [a, b],
+        "trials": len(rows),
+        "both_reached": len(both),
+        "length_ratio": ratio,
+        "at_a_stop": _paired(both, "a_at_a", "b_at_a"),
+        "at_b_stop": _paired(both, "a_at_b", "b_at_b"),
+        "at_own_stops": _paired(both, "a_at_a", "b_at_b"),
+        "wall_seconds": time.perf_counter() - t0,
+        "load_average": os.getloadavg(),
+    }
+    for key, label in (
+        ("at_own_stops", f"{b} at its stop − {a} at its stop"),
+        ("at_a_stop", f"both at {a}'s stopping length"),
+        ("at_b_stop", f"both at {b}'s stopping length"),
+    ):
+        s = summary[key]
+        print(
+            f"ΔAUPRC ({label}): {s['diff']:+.3f} [{s['ci_low']:+.3f}, {s['ci_high']:+.3f}], "
+            f"{b} higher/lower {s['b_higher']}/{s['b_lower']} of {s['n']}"
+        )
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            json.dump({"summary": summary, "rows": rows}, fh, indent=1)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
