@@ -497,6 +497,14 @@ class GainLesionConfig(GainLookaheadConfig):
         "its length scale): all of them, or those that could hide a whole untouched tumor "
         "of stop.min_tumor_radius_mm (PlanContext.hideable); off: the map's value.",
     )
+    map_positive_probability: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="Unsensed lattice points the map itself rates as more likely tumor than "
+        "not (occupancy > 1/2, e.g. the map's extrapolation around a found lesion) count "
+        "at least this tumor probability; 0: off (their calibrated occupancy).",
+    )
     visibility_exponent: float = Field(
         0.0,
         ge=0.0,
@@ -613,6 +621,27 @@ class PriorConfig(_Section):
         le=100.0,
         description="Gaussian blur of the CT's occupancy before it is fitted (the expected "
         "registration error), mm; null: registration_sigma_mm.",
+    )
+    lesion_register: bool = Field(
+        False,
+        description="Also keep the CT's lesions as objects (anatomap.planner.mapping."
+        "ct_lesions): where each could be given registration_sigma_mm, ruled out where "
+        "the probe has read healthy, dropped once a reading finds it; planners that use "
+        "it (gain-lesion) value its unsensed candidates at their probability.",
+    )
+    lesion_existence: float = Field(
+        0.9,
+        ge=0.0,
+        le=1.0,
+        description="Probability that a lesion the CT shows is there (the register's prior).",
+    )
+    lesion_reference_diameter_mm: float | None = Field(
+        20.0,
+        gt=0.0,
+        le=100.0,
+        description="The register values each CT lesion as much as a lesion of this "
+        "diameter (the detection measure counts lesions alike, not by volume): a 7 mm "
+        "lesion's candidates count (20/7)³ ≈ 23× their probability; null: by probability.",
     )
 
 

@@ -31,6 +31,7 @@ from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.kernels import csc_columns_matvec, first_looks
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
+from anatomap.planner.mapping.ct_lesions import LesionRegister
 from anatomap.planner.mapping.information import unobserved_weights
 from anatomap.planner.metrics import auprc
 from anatomap.planner.planning import PlanContext, Planner, make_planner
@@ -322,6 +323,7 @@ class Episode:
         self.sensor_rng: np.random.Generator = np.random.default_rng([0, _SENSOR_STREAM])
         #: The CT prior fitted into the map (None: no prior; see :meth:`apply_prior`).
         self.prior: CtPrior | None = None
+        self.lesion_register: LesionRegister | None = None
         #: The last looks absorbed, with their soft labels (for the logs).
         self.last_looks = np.zeros(0, dtype=np.int64)
         self.last_readings = np.zeros(0, dtype=np.float64)
@@ -340,6 +342,16 @@ class Episode:
             self.map.update(self.world.phi[rows], prior.soft_labels[rows], weights=weights)
         self.prior = prior
         self._stale = None
+        cfg = self.config.prior
+        if cfg.lesion_register:
+            self.lesion_register = LesionRegister.from_lesions(
+                self.world.query_points_mm,
+                self.world.lattice.spacing_mm,
+                prior.lesion_centres_mm,
+                prior.lesion_radii_mm,
+                cfg.registration_sigma_mm,
+                cfg.lesion_existence,
+            )
 
     def sense_start(self) -> None:
         """The first observation, at the start pose (Algorithm 1, line 7)."""
@@ -378,7 +390,17 @@ class Episode:
             ei=self.ei,
             hideable=self.hideable,
             positive=self.positive,
+            ct_lesion_probability=self._register_probability(),
         )
+
+    def _register_probability(self) -> NDArray[np.float64] | None:
+        """The CT lesion register brought up to the probe's record (None without one)."""
+        reg = self.lesion_register
+        if reg is None:
+            return None
+        reg.update(self.observed, self.positive)
+        ref = self.config.prior.lesion_reference_diameter_mm
+        return reg.probability(None if ref is None else 0.5 * ref)
 
     @property
     def detection(self) -> float:

@@ -71,6 +71,11 @@ class PlanContext:
     #: the map's smooth occupancy may not resolve (a lesion of a few lattice points).
     #: None: not tracked by the caller.
     positive: NDArray[np.bool_] | None = None
+    #: (Q,) value of each lattice point to the CT lesions not yet found: the probability
+    #: that one covers it, each lesion weighted as one of
+    #: ``prior.lesion_reference_diameter_mm`` (:class:`~anatomap.planner.mapping.
+    #: ct_lesions.LesionRegister`, with ``prior.lesion_register``); None without one.
+    ct_lesion_probability: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)

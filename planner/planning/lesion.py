@@ -85,6 +85,11 @@ class GainLesion(GainLookahead):
         elif s.floor == "hideable":
             hide = context_hideable(ctx)
             mu[hide] = np.maximum(mu[hide], s.base_rate)
+        if s.map_positive_probability > 0:
+            hi = ctx.occupancy > 0.5
+            mu[hi] = np.maximum(mu[hi], s.map_positive_probability)
+        if ctx.ct_lesion_probability is not None:
+            mu = np.maximum(mu, ctx.ct_lesion_probability)
         near = self.near_evidence(ctx)
         mu[near] = np.maximum(mu[near], s.evidence_probability)
         if s.visibility_exponent > 0:

@@ -66,6 +66,9 @@ class CtPrior:
     rows : (R,) int64 — the lattice points that receive a pseudo-observation.
     shown : (L,) bool — per lesion (scenario tumor): whether the CT shows it.
     false_centres_mm : (F, 3) — centres of the false blobs.
+    lesion_centres_mm : (K, 3) — the CT's lesion list: each shown lesion's centroid moved
+        by the displacement there, then each false blob's centre.
+    lesion_radii_mm : (K,) — their radii (half the equivalent diameter).
     """
 
     displacement_mm: NDArray[np.float64]
@@ -75,6 +78,8 @@ class CtPrior:
     rows: NDArray[np.int64]
     shown: NDArray[np.bool_]
     false_centres_mm: NDArray[np.float64]
+    lesion_centres_mm: NDArray[np.float64]
+    lesion_radii_mm: NDArray[np.float64]
 
 
 def prior_rng(seed: int) -> np.random.Generator:
@@ -159,7 +164,21 @@ def ct_prior(world: World, config: PriorConfig, rng: np.random.Generator) -> CtP
         rows = np.arange(len(q))
         negative = soft_labels(np.array([config.negative_rate]), config.base_rate)[0]
         labels[~positive] = negative
-    return CtPrior(u, occupancy, probability, labels, rows, shown, false_centres)
+    true_centres = np.array(
+        [world.tumor_points_mm[sl].mean(axis=0) for sl in world.lesion_slices]
+    ).reshape(-1, 3)
+    moved = np.zeros((0, 3))
+    if len(true_centres):
+        _, near = cKDTree(q).query(true_centres)
+        moved = true_centres + u[near]
+    radii = 0.5 * np.asarray(world.lesion_diameters_mm, dtype=np.float64)
+    lesion_centres = np.concatenate([moved[shown], false_centres.reshape(-1, 3)])
+    lesion_radii = np.concatenate(
+        [radii[shown], np.full(len(false_centres), 0.5 * config.false_lesion_diameter_mm)]
+    )
+    return CtPrior(
+        u, occupancy, probability, labels, rows, shown, false_centres, lesion_centres, lesion_radii
+    )
 
 
 def _blur_on_lattice(world: World, values: NDArray[np.bool_], sigma_mm: float) -> NDArray:
