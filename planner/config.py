@@ -505,6 +505,14 @@ class GainLesionConfig(GainLookaheadConfig):
         "not (occupancy > 1/2, e.g. the map's extrapolation around a found lesion) count "
         "at least this tumor probability; 0: off (their calibrated occupancy).",
     )
+    map_positive_radius_mm: float | None = Field(
+        None,
+        gt=0.0,
+        le=100.0,
+        description="Apply map_positive_probability only within this distance of a point "
+        "whose readings say tumor (the map's extrapolation of what the probe found, not "
+        "of the CT prior); null: wherever the map says more than 1/2.",
+    )
     visibility_exponent: float = Field(
         0.0,
         ge=0.0,
@@ -623,11 +631,12 @@ class PriorConfig(_Section):
         "registration error), mm; null: registration_sigma_mm.",
     )
     lesion_register: bool = Field(
-        False,
+        True,
         description="Also keep the CT's lesions as objects (anatomap.planner.mapping."
         "ct_lesions): where each could be given registration_sigma_mm, ruled out where "
         "the probe has read healthy, dropped once a reading finds it; planners that use "
-        "it (gain-lesion) value its unsensed candidates at their probability.",
+        "it (gain-lesion) value its unsensed candidates at their value. false: the CT "
+        "reaches the planners only through the map's pseudo-observations.",
     )
     lesion_existence: float = Field(
         0.9,

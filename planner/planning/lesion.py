@@ -71,10 +71,13 @@ class GainLesion(GainLookahead):
     def near_evidence(self, ctx: PlanContext) -> NDArray[np.bool_]:
         """(Q,) bool: lattice points within ``evidence_radius_mm`` of a point whose
         readings say tumor (none when the caller tracks no readings)."""
-        r = self.settings.evidence_radius_mm
-        if ctx.positive is None or r <= 0 or not ctx.positive.any():
+        return self._near_positive(ctx, self.settings.evidence_radius_mm)
+
+    @staticmethod
+    def _near_positive(ctx: PlanContext, radius_mm: float) -> NDArray[np.bool_]:
+        if ctx.positive is None or radius_mm <= 0 or not ctx.positive.any():
             return np.zeros(len(ctx.observed), dtype=bool)
-        return dilate_points(ctx.geometry, ctx.positive, r)
+        return dilate_points(ctx.geometry, ctx.positive, radius_mm)
 
     def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
         s = self.settings
@@ -87,6 +90,8 @@ class GainLesion(GainLookahead):
             mu[hide] = np.maximum(mu[hide], s.base_rate)
         if s.map_positive_probability > 0:
             hi = ctx.occupancy > 0.5
+            if s.map_positive_radius_mm is not None:
+                hi &= self._near_positive(ctx, s.map_positive_radius_mm)
             mu[hi] = np.maximum(mu[hi], s.map_positive_probability)
         if ctx.ct_lesion_probability is not None:
             mu = np.maximum(mu, ctx.ct_lesion_probability)

@@ -92,10 +92,10 @@ def test_ct_lesion_list_sits_on_the_true_lesions_at_sigma_zero() -> None:
     assert np.all(shift > 0) and np.all(shift < 3 * 5.0 + cfg5.map.lattice_mm)
 
 
-def test_episode_register_reaches_gain_lesion_only_when_asked() -> None:
+def test_episode_register_reaches_gain_lesion_unless_switched_off() -> None:
     scn = tiny_scenario()
-    off = tiny_config(prior={"source": "ct"})
-    on = tiny_config(prior={"source": "ct", "lesion_register": True})
+    off = tiny_config(prior={"source": "ct", "lesion_register": False})
+    on = tiny_config(prior={"source": "ct"})  # on by default with a CT prior
     world = build_world(scn, on)
     e_off = open_episode(world, "gain-lesion", off, 0, seed=2)
     e_on = open_episode(world, "gain-lesion", on, 0, seed=2)

@@ -178,3 +178,36 @@ def test_gain_lesion_hideable_option_masks_like_gain_lookahead():
     s = cfg.methods.gain_lesion
     expected = hideable_weights(ctx, plain.weights(ctx), s.evidence, s.base_rate)
     np.testing.assert_array_equal(GainLesion(cfg).weights(ctx), expected)
+
+
+def test_map_positive_probability_trusts_the_map_where_it_says_tumor():
+    cfg = tiny_config()
+    world = World(tiny_scenario(), cfg)
+    pts = world.query_points_mm
+    q = len(pts)
+    vq = cfg.map.lattice_mm**3
+    rho = cfg.methods.gain_lesion.base_rate
+    d = np.linalg.norm(pts - pts[q // 2], axis=1)
+    positive = d < 3.0  # a lesion read as tumor at one place
+    observed = positive.copy()
+    occ = np.full(q, 0.02)
+    hi = (d > 8.0) & (d < 14.0)  # the map's extrapolation beside it: above ½, unsensed
+    far = d > 40.0
+    occ[hi] = 0.9
+    occ[far] = 0.8  # and, far from any reading, e.g. a CT blob
+    ctx = _ctx(world, cfg, observed=observed, positive=positive, occ=occ)
+    from anatomap.planner.mapping.information import calibrate
+
+    base = GainLesion(cfg).weights(ctx)  # off by default: the calibrated value (0.08)
+    np.testing.assert_allclose(base[hi], calibrate(np.full(hi.sum(), 0.9), rho) * vq)
+    on = cfg.replace(methods={"gain_lesion": {"map_positive_probability": 0.5}})
+    w = GainLesion(on).weights(ctx)
+    np.testing.assert_allclose(w[hi], 0.5 * vq)
+    np.testing.assert_allclose(w[far], 0.5 * vq)
+    assert np.all(w[observed] == 0.0)
+    low = ~observed & ~hi & ~far & (d > 8.0)
+    np.testing.assert_allclose(w[low], base[low])  # the rest is untouched
+    near = on.replace(methods={"gain_lesion": {"map_positive_radius_mm": 20.0}})
+    w_near = GainLesion(near).weights(ctx)
+    np.testing.assert_allclose(w_near[hi], 0.5 * vq)  # within 20 mm of the reading
+    np.testing.assert_allclose(w_near[far], base[far])  # not beside any reading
