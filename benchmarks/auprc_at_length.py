@@ -67,6 +67,8 @@ def _curve(
     ep = open_episode(world, method, cfg, start, seed)
     labels = world.scenario.anatomy.eval_labels
     curve: list[tuple[float, float]] = []
+    if ep.stop_reason == "target":  # the start pose alone crossed the target
+        ep.stop_reason = ""
     while True:
         if ep.plan() is None:
             break
