@@ -505,14 +505,6 @@ class GainLesionConfig(GainLookaheadConfig):
         "not (occupancy > 1/2, e.g. the map's extrapolation around a found lesion) count "
         "at least this tumor probability; 0: off (their calibrated occupancy).",
     )
-    map_positive_radius_mm: float | None = Field(
-        None,
-        gt=0.0,
-        le=100.0,
-        description="Apply map_positive_probability only within this distance of a point "
-        "whose readings say tumor (the map's extrapolation of what the probe found, not "
-        "of the CT prior); null: wherever the map says more than 1/2.",
-    )
     visibility_exponent: float = Field(
         0.0,
         ge=0.0,

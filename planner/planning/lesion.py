@@ -31,8 +31,17 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
   ``hideable`` applies the floor only where a whole untouched tumor of
   ``stop.min_tumor_radius_mm`` could hide.
 
-A further weight, ``visibility_exponent`` (tissue that few cones see counts more), was
-measured and is off by default.
+- **CT lesions** (with a CT prior and ``prior.lesion_register``, the default then): an
+  unsensed point is worth at least its value to the CT's lesions not yet found
+  (:attr:`PlanContext.ct_lesion_probability`, see
+  :mod:`anatomap.planner.mapping.ct_lesions`).
+
+Two further weights were measured and are off by default: ``visibility_exponent``
+(tissue that few cones see counts more) and ``map_positive_probability`` (unsensed
+tissue the map rates above ½ is worth at least this; 0.5 made the path 0.876× [0.781,
+0.958] on ``phantoms-dev`` and 0.999× [0.936, 1.065] on ``synthetic-dev`` without a
+prior, but 1.136× [1.007, 1.275] with the CT prior and the register, whose CT blobs it
+then sweeps).
 """
 
 from __future__ import annotations
@@ -71,13 +80,10 @@ class GainLesion(GainLookahead):
     def near_evidence(self, ctx: PlanContext) -> NDArray[np.bool_]:
         """(Q,) bool: lattice points within ``evidence_radius_mm`` of a point whose
         readings say tumor (none when the caller tracks no readings)."""
-        return self._near_positive(ctx, self.settings.evidence_radius_mm)
-
-    @staticmethod
-    def _near_positive(ctx: PlanContext, radius_mm: float) -> NDArray[np.bool_]:
-        if ctx.positive is None or radius_mm <= 0 or not ctx.positive.any():
+        r = self.settings.evidence_radius_mm
+        if ctx.positive is None or r <= 0 or not ctx.positive.any():
             return np.zeros(len(ctx.observed), dtype=bool)
-        return dilate_points(ctx.geometry, ctx.positive, radius_mm)
+        return dilate_points(ctx.geometry, ctx.positive, r)
 
     def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
         s = self.settings
@@ -90,8 +96,6 @@ class GainLesion(GainLookahead):
             mu[hide] = np.maximum(mu[hide], s.base_rate)
         if s.map_positive_probability > 0:
             hi = ctx.occupancy > 0.5
-            if s.map_positive_radius_mm is not None:
-                hi &= self._near_positive(ctx, s.map_positive_radius_mm)
             mu[hi] = np.maximum(mu[hi], s.map_positive_probability)
         if ctx.ct_lesion_probability is not None:
             mu = np.maximum(mu, ctx.ct_lesion_probability)

@@ -207,7 +207,3 @@ def test_map_positive_probability_trusts_the_map_where_it_says_tumor():
     assert np.all(w[observed] == 0.0)
     low = ~observed & ~hi & ~far & (d > 8.0)
     np.testing.assert_allclose(w[low], base[low])  # the rest is untouched
-    near = on.replace(methods={"gain_lesion": {"map_positive_radius_mm": 20.0}})
-    w_near = GainLesion(near).weights(ctx)
-    np.testing.assert_allclose(w_near[hi], 0.5 * vq)  # within 20 mm of the reading
-    np.testing.assert_allclose(w_near[far], base[far])  # not beside any reading
