@@ -390,10 +390,10 @@ class Episode:
             ei=self.ei,
             hideable=self.hideable,
             positive=self.positive,
-            ct_lesion_probability=self._register_probability(),
+            ct_lesion_value=self._register_value(),
         )
 
-    def _register_probability(self) -> NDArray[np.float64] | None:
+    def _register_value(self) -> NDArray[np.float64] | None:
         """The CT lesion register brought up to the probe's record (None without one)."""
         reg = self.lesion_register
         if reg is None:

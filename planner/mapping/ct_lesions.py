@@ -30,8 +30,12 @@ would:
   ``q(x) = e · Σ_{live c covering x} w_c / (e · W_live + 1 − e)`` (W_live: the live
   candidates' weight), summed over the register's lesions (capped at 1).
 
-Planners see it only as this probability on the query lattice (``PlanContext``
-``ct_lesion_probability``); the oracle and the detection measure never see it.
+Planners see it only as a value per query point (``PlanContext.ct_lesion_value``): that
+probability with each lesion counted as one of ``prior.lesion_reference_diameter_mm``
+(:meth:`LesionRegister.probability` with a reference radius), since the detection
+measure counts lesions alike, not by volume. The oracle and the detection measure never
+see it. The register is brought up to the probe's record at every plan, so, like the
+map, its state follows the sequence of plans (a replayed session replays it exactly).
 """
 
 from __future__ import annotations

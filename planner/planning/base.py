@@ -75,7 +75,7 @@ class PlanContext:
     #: that one covers it, each lesion weighted as one of
     #: ``prior.lesion_reference_diameter_mm`` (:class:`~anatomap.planner.mapping.
     #: ct_lesions.LesionRegister`, with ``prior.lesion_register``); None without one.
-    ct_lesion_probability: NDArray[np.float64] | None = None
+    ct_lesion_value: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
 
 - **CT lesions** (with a CT prior and ``prior.lesion_register``, the default then): an
   unsensed point is worth at least its value to the CT's lesions not yet found
-  (:attr:`PlanContext.ct_lesion_probability`, see
+  (:attr:`PlanContext.ct_lesion_value`, see
   :mod:`anatomap.planner.mapping.ct_lesions`).
 
 Two further weights were measured and are off by default: ``visibility_exponent``
@@ -97,8 +97,8 @@ class GainLesion(GainLookahead):
         if s.map_positive_probability > 0:
             hi = ctx.occupancy > 0.5
             mu[hi] = np.maximum(mu[hi], s.map_positive_probability)
-        if ctx.ct_lesion_probability is not None:
-            mu = np.maximum(mu, ctx.ct_lesion_probability)
+        if ctx.ct_lesion_value is not None:
+            mu = np.maximum(mu, ctx.ct_lesion_value)
         near = self.near_evidence(ctx)
         mu[near] = np.maximum(mu[near], s.evidence_probability)
         if s.visibility_exponent > 0:

@@ -99,9 +99,9 @@ def test_episode_register_reaches_gain_lesion_unless_switched_off() -> None:
     world = build_world(scn, on)
     e_off = open_episode(world, "gain-lesion", off, 0, seed=2)
     e_on = open_episode(world, "gain-lesion", on, 0, seed=2)
-    assert e_off.context().ct_lesion_probability is None
+    assert e_off.context().ct_lesion_value is None
     ctx = e_on.context()
-    q = ctx.ct_lesion_probability
+    q = ctx.ct_lesion_value
     assert q is not None and e_on.lesion_register is not None
     assert e_on.lesion_register.n_lesions == int(e_on.prior.shown.sum())
     # gain-lesion values every unsensed point at least at the register's value.
