@@ -18,6 +18,10 @@ topic               schema                       content
 ``/map/prior``      ``foxglove.PointCloud``      the CT prior's tumor probability on the
                                                  lattice points it covers, once (jobs with
                                                  ``prior.source = ct`` only)
+``/map/ct_lesions`` ``foxglove.PointCloud``     where a CT lesion not yet found could be:
+                                                 the lesion register's probability on the
+                                                 lattice points it covers, each iteration
+                                                 (empty once all are found or ruled out)
 ``/sensor/readings`` ``foxglove.PointCloud``     the iteration's readings: per lattice point
                                                  seen, the mean P(tumor | reading) of its
                                                  looks (noisy sensor: 0 < value < 1)
@@ -72,6 +76,7 @@ TOPICS: dict[str, str] = {
     "/map/occupancy": "foxglove.PointCloud",
     "/map/ei": "foxglove.PointCloud",
     "/map/prior": "foxglove.PointCloud",
+    "/map/ct_lesions": "foxglove.PointCloud",
     "/sensor/readings": "foxglove.PointCloud",
     "/metrics": "anatomap.IterationMetrics",
 }
@@ -219,6 +224,11 @@ class McapLog:
         points = np.asarray(view.query_points_mm, dtype=np.float64).reshape(-1, 3)
         self._write("/map/occupancy", self._cloud(points, view.occupancy, "occupancy", t_ns), t_ns)
         self._write("/map/ei", self._cloud(points, view.ei, "ei", t_ns), t_ns)
+        lesions = getattr(view, "ct_lesion_probability", None)
+        if lesions is not None:
+            keep = np.asarray(lesions) > 0
+            cloud = self._cloud(points[keep], np.asarray(lesions)[keep], "ct_lesion", t_ns)
+            self._write("/map/ct_lesions", cloud, t_ns)
         readings = getattr(view, "readings", None)
         if readings is not None and len(readings):
             where = np.asarray(view.readings_points_mm, dtype=np.float64).reshape(-1, 3)

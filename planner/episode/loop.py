@@ -105,6 +105,9 @@ class IterationView:
     #: seen and the mean reading P(tumor | reading) of their looks.
     readings_points_mm: NDArray[np.float64] | None = None
     readings: NDArray[np.float64] | None = None
+    #: (Q,) the probability that a CT lesion not yet found covers each lattice point
+    #: (the CT lesion register; None without one).
+    ct_lesion_probability: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -936,6 +939,9 @@ class Episode:
             probe_position_mm=self.positions[-1],
             probe_normal=world.normals[self.current],
             path_positions_mm=np.asarray(self.positions),
+            ct_lesion_probability=(
+                None if self.lesion_register is None else self.lesion_register.probability()
+            ),
             **self._recent_readings(),
         )
 

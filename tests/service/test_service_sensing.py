@@ -60,6 +60,15 @@ def test_job_with_a_ct_prior_and_a_noisy_sensor(make_server) -> None:
         }
         assert counts["/map/prior"] == 1
         assert counts["/sensor/readings"] >= 1
+        # The CT lesion register, each iteration: where a listed lesion not yet found
+        # could be (probabilities in (0, 1]; it shrinks as the probe rules places out).
+        assert counts["/map/ct_lesions"] == counts["/metrics"] >= 1
+        sizes = []
+        for _, _, message in reader.iter_messages(topics=["/map/ct_lesions"]):
+            _, prob = _values(message.data)
+            assert np.all((prob > 0) & (prob <= 1))
+            sizes.append(len(prob))
+        assert sizes[0] > 0 and sizes[-1] <= sizes[0]
         for _, _, message in reader.iter_messages(topics=["/map/prior"]):
             points, prob = _values(message.data)
             assert len(points) > 0 and np.all((prob > 0) & (prob <= 1))
@@ -87,6 +96,7 @@ def test_job_without_a_prior_logs_no_prior(make_server) -> None:
             for ch in summary.channels.values()
         }
         assert counts["/map/prior"] == 0
+        assert counts["/map/ct_lesions"] == 0
         # Noiseless readings are the truth: 0 or 1.
         for _, _, m in make_reader(io.BytesIO(log.content)).iter_messages(
             topics=["/sensor/readings"]
