@@ -29,6 +29,10 @@ would:
   Bayes over the live candidates gives the lesion's probability of being at each point,
   ``q(x) = e · Σ_{live c covering x} w_c / (e · W_live + 1 − e)`` (W_live: the live
   candidates' weight), summed over the register's lesions (capped at 1).
+  "Reads tumor" is the episode's ``positive`` record (the mean soft label of a point's
+  looks above ½). Under the noisy sensor a missed tumor can therefore rule out the right
+  candidate: the register counts readings, it does not weigh them by their likelihood
+  (measured only with the noiseless sensor).
 
 Planners see it only as a value per query point (``PlanContext.ct_lesion_value``): that
 probability with each lesion counted as one of ``prior.lesion_reference_diameter_mm``
