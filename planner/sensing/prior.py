@@ -29,8 +29,13 @@ lattice (mm):
    as healthy gets no pseudo-observation: the map keeps its uninformed prior there,
    since a CT does miss small lesions.
 
-Map-based planners see the prior only through the map; the oracle (truth) and the
-detection measure do not see it.
+4. **The lesion list** (:attr:`CtPrior.lesion_centres_mm`, ``lesion_radii_mm``): each
+   shown lesion's centroid moved by the displacement there, with its radius, then the
+   false blobs, at the CT's own resolution (not the lattice's), for the CT lesion
+   register (:mod:`anatomap.planner.mapping.ct_lesions`).
+
+Map-based planners see the prior through the map (and ``gain-lesion`` also through the
+lesion register); the oracle (truth) and the detection measure do not see it.
 """
 
 from __future__ import annotations
