@@ -79,6 +79,9 @@ def _curve(
             ep.stop_reason = ""  # keep going: the comparison needs the longer length
         if ep.stop_reason or (ep.crossed_at is not None and ep.length_mm >= until_mm):
             break
+        # Past the target the episode checks no budget of its own (it would have stopped).
+        if ep.length_mm >= cfg.stop.max_length_mm or ep.iteration >= cfg.stop.max_iterations:
+            break
     ep.update_map()
     occ, _ = ep.map.predict(world.eval_phi)
     curve.append((float(ep.length_mm), auprc(labels, occ)))
