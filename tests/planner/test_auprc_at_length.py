@@ -1,0 +1,44 @@
+"""benchmarks/auprc_at_length.py: the replay is the evaluation's episode up to its stop."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+
+from anatomap.planner.episode.loop import run_episode
+from anatomap.planner.sensing.world import build_world
+from anatomap.planner.testing import tiny_config, tiny_scenario
+
+
+def _module():
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "auprc_at_length.py"
+    spec = importlib.util.spec_from_file_location("auprc_at_length", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_replay_stops_where_the_episode_does_and_runs_on_past_it() -> None:
+    aal = _module()
+    scn, cfg = tiny_scenario(), tiny_config()
+    world = build_world(scn, cfg)
+    for method in ("ours", "gain-lesion"):
+        ref = run_episode(scn, method, config=cfg, start_vertex=0, seed=3, world=world)
+        crossed, curve = aal._curve(world, method, cfg, 0, 3, 0.0)
+        assert ref.reached and crossed is not None
+        assert math.isclose(crossed, ref.arc_length_mm)  # the evaluation's stopping length
+        # Driven on to twice that length: the same crossing, a longer curve.
+        crossed2, longer = aal._curve(world, method, cfg, 0, 3, 2.0 * crossed)
+        assert crossed2 == crossed and longer[: len(curve) - 1] == curve[:-1]
+        arcs = [a for a, _ in longer]
+        assert arcs == sorted(arcs) and arcs[-1] >= 2.0 * crossed
+        assert all(0.0 <= au <= 1.0 for _, au in longer)
+    # _at: the last record at or before the length.
+    pts = [(0.0, 0.1), (10.0, 0.2), (20.0, 0.3)]
+    assert aal._at(pts, 15.0) == 0.2 and aal._at(pts, 20.0) == 0.3
+    assert math.isnan(aal._at(pts, -1.0))
+    assert np.isfinite(aal._at(pts, 1e9))
