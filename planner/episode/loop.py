@@ -354,6 +354,7 @@ class Episode:
                 prior.lesion_radii_mm,
                 cfg.registration_sigma_mm,
                 cfg.lesion_existence,
+                tree=self.world.query_tree,
             )
 
     def sense_start(self) -> None:

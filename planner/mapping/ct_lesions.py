@@ -44,7 +44,7 @@ map, its state follows the sequence of plans (a replayed session replays it exac
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,6 +87,11 @@ class LesionRegister:
     found: NDArray[np.bool_]
     existence: float
     refute_fraction: float = 0.5
+    #: (C,) the number of lattice points each candidate covers (fixed; from ``covers``).
+    cover_size: NDArray[np.float64] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.cover_size = np.asarray(self.covers.sum(axis=1), dtype=np.float64).ravel()
 
     @classmethod
     def from_lesions(
@@ -98,10 +103,12 @@ class LesionRegister:
         sigma_mm: float,
         existence: float,
         refute_fraction: float = 0.5,
+        tree: cKDTree | None = None,
     ) -> LesionRegister:
         """The register of the CT's lesion list (centres and radii, mm) over the query
-        points ``points_mm`` (Q, 3) of a lattice of ``spacing_mm``."""
-        tree = cKDTree(points_mm)
+        points ``points_mm`` (Q, 3) of a lattice of ``spacing_mm`` (``tree``: a KD-tree
+        over them, built here when not given)."""
+        tree = cKDTree(points_mm) if tree is None else tree
         sigma = max(float(sigma_mm), 0.5 * spacing_mm)
         reach = SEARCH_SIGMAS * sigma + spacing_mm
         candidates, lesion_of, weights, rows, cols = [], [], [], [], []
@@ -146,12 +153,11 @@ class LesionRegister:
         (Q,) sensed lattice points, ``positive`` (Q,) those whose readings say tumor."""
         if not len(self.live):
             return
-        size = np.asarray(self.covers.sum(axis=1)).ravel()
         seen = self.covers @ observed.astype(np.float64)
         hits = self.covers @ positive.astype(np.float64)
         confirmed = np.unique(self.lesion_of[self.live & (hits > 0)])
         self.found[confirmed] = True
-        self.live &= ~((hits == 0) & (seen >= self.refute_fraction * size))
+        self.live &= ~((hits == 0) & (seen >= self.refute_fraction * self.cover_size))
         self.live &= ~self.found[self.lesion_of]
 
     def probability(self, reference_radius_mm: float | None = None) -> NDArray[np.float64]:

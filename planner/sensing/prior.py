@@ -169,12 +169,10 @@ def ct_prior(world: World, config: PriorConfig, rng: np.random.Generator) -> CtP
         rows = np.arange(len(q))
         negative = soft_labels(np.array([config.negative_rate]), config.base_rate)[0]
         labels[~positive] = negative
-    true_centres = np.array(
-        [world.tumor_points_mm[sl].mean(axis=0) for sl in world.lesion_slices]
-    ).reshape(-1, 3)
+    true_centres = np.asarray(world.lesion_centroids_mm, dtype=np.float64).reshape(-1, 3)
     moved = np.zeros((0, 3))
     if len(true_centres):
-        _, near = cKDTree(q).query(true_centres)
+        _, near = world.query_tree.query(true_centres)
         moved = true_centres + u[near]
     radii = 0.5 * np.asarray(world.lesion_diameters_mm, dtype=np.float64)
     lesion_centres = np.concatenate([moved[shown], false_centres.reshape(-1, 3)])

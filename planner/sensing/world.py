@@ -258,6 +258,7 @@ class World:
         self.phi_sq: sparse.csr_matrix = self.phi.multiply(self.phi).tocsr()
         self._eval_phi: sparse.csr_matrix | None = None
         self._phi_csc: sparse.csc_matrix | None = None
+        self._query_tree: cKDTree | None = None
         self._lock = threading.Lock()
         # The farthest a point in a cone can be from its apex (its slant length, with
         # the containment test's tolerance): bounds the tumor points an edge can see.
@@ -291,6 +292,14 @@ class World:
     def new_map(self) -> HilbertMap:
         a = self.scenario.anatomy
         return HilbertMap(a.box_min_mm, a.box_max_mm, self.config.map)
+
+    @property
+    def query_tree(self) -> cKDTree:
+        """A KD-tree over the query lattice points (built once, shared by the trials)."""
+        with self._lock:
+            if self._query_tree is None:
+                self._query_tree = cKDTree(self.query_points_mm)
+            return self._query_tree
 
     @property
     def eval_phi(self) -> sparse.csr_matrix:
