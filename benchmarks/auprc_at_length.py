@@ -44,13 +44,14 @@ from typing import Any
 import numpy as np
 
 from anatomap.planner.config import EpisodeConfig
-from anatomap.planner.episode.loop import open_episode, start_vertex_for
+from anatomap.planner.episode.loop import open_episode
 from anatomap.planner.evaluation.stats import mean_ci
 from anatomap.planner.evaluation.sweep import (
     ScenarioSource,
     StoredSource,
     SyntheticSource,
-    trial_seed,
+    source_from_description,
+    trial_start,
 )
 from anatomap.planner.metrics import auprc
 from anatomap.planner.scenario.store import list_scenarios, scenario_dir
@@ -108,8 +109,7 @@ def run_trial(
         scenario = source.load()
         cfg = EpisodeConfig.from_dict(config)
         world = build_world(scenario, cfg)
-        s = trial_seed(seed, scenario.id, j)
-        start = start_vertex_for(scenario, s)
+        s, start = trial_start(scenario, seed, j)
         a, b = methods
         la, ca = _curve(world, a, cfg, start, s, 0.0)
         lb, cb = _curve(world, b, cfg, start, s, la if la is not None else 0.0)
@@ -158,12 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.run, encoding="utf-8") as fh:
             run = json.load(fh)
         cfg = run["config"]
-        sources = [
-            SyntheticSource(layout=int(d["layout"]), seed=int(d["seed"]))
-            if d["kind"] == "synthetic"
-            else StoredSource(str(d["path"]))
-            for d in cfg["scenarios"]
-        ]
+        sources = [source_from_description(d) for d in cfg["scenarios"]]
         args.starts, args.seed, config = int(cfg["starts"]), int(cfg["seed"]), cfg["episode"]
         for t in run["trials"]:
             if t["method"] in (a, b) and t["reached"]:

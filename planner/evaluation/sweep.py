@@ -52,8 +52,10 @@ __all__ = [
     "make_executor",
     "parse_methods",
     "run_evaluation",
+    "source_from_description",
     "summarize",
     "trial_seed",
+    "trial_start",
     "write_json_atomic",
     "write_run",
 ]
@@ -96,6 +98,13 @@ def trial_seed(seed: int, key: str, start_index: int) -> int:
     """Stable 31-bit seed of trial ``start_index`` on scenario ``key``."""
     digest = hashlib.sha256(f"{seed}:{key}:{start_index}".encode()).digest()
     return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def trial_start(scenario: Scenario, seed: int, start_index: int) -> tuple[int, int]:
+    """``(trial seed, start vertex)`` of trial ``start_index`` on ``scenario`` in a run
+    seeded ``seed``: what every method of the trial runs with."""
+    s = trial_seed(seed, scenario.id, start_index)
+    return s, start_vertex_for(scenario, s)
 
 
 def parse_methods(spec: str | Sequence[str]) -> list[str]:
@@ -222,8 +231,7 @@ def run_chunk(
         world = build_world(scenario, cfg)
         out = []
         for j in start_indices:
-            s = trial_seed(seed, scenario.id, j)
-            start = start_vertex_for(scenario, s)
+            s, start = trial_start(scenario, seed, j)
             for m in methods:
                 res = run_episode(scenario, m, config=cfg, start_vertex=start, seed=s, world=world)
                 rec = trial_record(res, j)
@@ -349,6 +357,14 @@ def _describe(src: ScenarioSource) -> dict[str, Any]:
     if isinstance(src, SyntheticSource):
         return {"kind": "synthetic", "layout": src.layout, "seed": src.seed, "id": src.key}
     return {"kind": "stored", "path": str(src.path), "id": src.key}
+
+
+def source_from_description(d: dict[str, Any]) -> ScenarioSource:
+    """The source a results.json's ``config.scenarios`` entry describes (the inverse of
+    what :func:`run_evaluation` records), to run a stored run's trials again."""
+    if d.get("kind") == "synthetic":
+        return SyntheticSource(layout=int(d["layout"]), seed=int(d["seed"]))
+    return StoredSource(str(d["path"]))
 
 
 def _progress(total: int, enabled: bool) -> Any:

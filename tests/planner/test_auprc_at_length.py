@@ -42,3 +42,20 @@ def test_replay_stops_where_the_episode_does_and_runs_on_past_it() -> None:
     assert aal._at(pts, 15.0) == 0.2 and aal._at(pts, 20.0) == 0.3
     assert math.isnan(aal._at(pts, -1.0))
     assert np.isfinite(aal._at(pts, 1e9))
+
+
+def test_a_run_records_sources_that_describe_them_back() -> None:
+    from anatomap.planner.evaluation.sweep import (
+        StoredSource,
+        SyntheticSource,
+        _describe,
+        source_from_description,
+    )
+
+    for src in (SyntheticSource(layout=3, seed=7), StoredSource("/some/store/lits-0-abc")):
+        d = (
+            _describe(src)
+            if isinstance(src, SyntheticSource)
+            else {"kind": "stored", "path": src.path, "id": "lits-0-abc"}
+        )
+        assert source_from_description(d) == src
