@@ -137,8 +137,9 @@ def _paired(rows: list[dict[str, Any]], ka: str, kb: str) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+def add_source_arguments(ap: argparse.ArgumentParser) -> None:
+    """The trial-source options (``--run`` | ``--store`` | ``--synthetic``, with the
+    suite's ``--layouts``, ``--seed`` and ``--starts``)."""
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--run", help="an evaluation's results.json: its trials and config")
     src.add_argument("--store", help="scenario store (every scenario in it)")
@@ -146,11 +147,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--layouts", type=int, default=30)
     ap.add_argument("--seed", type=int, default=0, help="the suite's seed (not with --run)")
     ap.add_argument("--starts", type=int, default=10)
-    ap.add_argument("--methods", default="ours,gain-lesion", help="A,B (B is compared to A)")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", help="also write the per-trial rows and summary here (JSON)")
-    args = ap.parse_args(argv)
-    a, b = args.methods.split(",")
+
+
+def trial_sources(
+    args: argparse.Namespace, methods: tuple[str, ...]
+) -> tuple[list[ScenarioSource], dict[str, Any], dict[tuple[str, int, str], float]]:
+    """``(sources, episode config, recorded stopping lengths)`` from the source options.
+
+    With ``--run`` the scenarios, starts, seed and config are the run's (``args.starts``
+    and ``args.seed`` are set from it) and the recorded lengths are its reached trials'
+    of ``methods``; otherwise the config is the default and nothing is recorded."""
     recorded: dict[tuple[str, int, str], float] = {}
     config = EpisodeConfig().to_dict()
     sources: list[ScenarioSource]
@@ -161,13 +167,25 @@ def main(argv: list[str] | None = None) -> int:
         sources = [source_from_description(d) for d in cfg["scenarios"]]
         args.starts, args.seed, config = int(cfg["starts"]), int(cfg["seed"]), cfg["episode"]
         for t in run["trials"]:
-            if t["method"] in (a, b) and t["reached"]:
+            if t["method"] in methods and t["reached"]:
                 recorded[(t["scenario"], int(t["start_index"]), t["method"])] = t["arc_length_mm"]
     elif args.synthetic:
         sources = [SyntheticSource(layout=k, seed=args.seed) for k in range(args.layouts)]
     else:
         ids = [m["id"] for m in list_scenarios(args.store)]
         sources = [StoredSource(str(scenario_dir(args.store, i))) for i in ids]
+    return sources, config, recorded
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    add_source_arguments(ap)
+    ap.add_argument("--methods", default="ours,gain-lesion", help="A,B (B is compared to A)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", help="also write the per-trial rows and summary here (JSON)")
+    args = ap.parse_args(argv)
+    a, b = args.methods.split(",")
+    sources, config, recorded = trial_sources(args, (a, b))
     jobs = [(s, j) for s in sources for j in range(args.starts)]
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
