@@ -38,6 +38,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -151,13 +152,14 @@ def add_source_arguments(ap: argparse.ArgumentParser) -> None:
 
 def trial_sources(
     args: argparse.Namespace, methods: tuple[str, ...]
-) -> tuple[list[ScenarioSource], dict[str, Any], dict[tuple[str, int, str], float]]:
-    """``(sources, episode config, recorded stopping lengths)`` from the source options.
+) -> tuple[list[ScenarioSource], dict[str, Any], dict[tuple[str, int, str], dict[str, Any]]]:
+    """``(sources, episode config, recorded trials)`` from the source options.
 
     With ``--run`` the scenarios, starts, seed and config are the run's (``args.starts``
-    and ``args.seed`` are set from it) and the recorded lengths are its reached trials'
-    of ``methods``; otherwise the config is the default and nothing is recorded."""
-    recorded: dict[tuple[str, int, str], float] = {}
+    and ``args.seed`` are set from it) and the recorded trials are its reached trials of
+    ``methods`` by ``(scenario, start index, method)``; otherwise the config is the
+    default and nothing is recorded."""
+    recorded: dict[tuple[str, int, str], dict[str, Any]] = {}
     config = EpisodeConfig().to_dict()
     sources: list[ScenarioSource]
     if args.run:
@@ -168,13 +170,33 @@ def trial_sources(
         args.starts, args.seed, config = int(cfg["starts"]), int(cfg["seed"]), cfg["episode"]
         for t in run["trials"]:
             if t["method"] in methods and t["reached"]:
-                recorded[(t["scenario"], int(t["start_index"]), t["method"])] = t["arc_length_mm"]
+                recorded[(t["scenario"], int(t["start_index"]), t["method"])] = t
     elif args.synthetic:
         sources = [SyntheticSource(layout=k, seed=args.seed) for k in range(args.layouts)]
     else:
         ids = [m["id"] for m in list_scenarios(args.store)]
         sources = [StoredSource(str(scenario_dir(args.store, i))) for i in ids]
     return sources, config, recorded
+
+
+def run_trials(
+    trial: Callable[..., dict[str, Any]],
+    sources: list[ScenarioSource],
+    args: argparse.Namespace,
+    methods: tuple[str, str],
+    config: dict[str, Any],
+) -> list[dict[str, Any]]:
+    """``trial(source, start index, methods, config, seed)`` for every start of every
+    source, on ``args.workers`` processes, with a count on stderr; rows in job order."""
+    jobs = [(s, j) for s in sources for j in range(args.starts)]
+    rows: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(args.workers) as pool:
+        futures = [pool.submit(trial, s, j, methods, config, args.seed) for s, j in jobs]
+        for k, f in enumerate(futures, 1):
+            rows.append(f.result())
+            print(f"\r{k}/{len(jobs)} trials", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -186,18 +208,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     a, b = args.methods.split(",")
     sources, config, recorded = trial_sources(args, (a, b))
-    jobs = [(s, j) for s in sources for j in range(args.starts)]
     t0 = time.perf_counter()
-    rows: list[dict[str, Any]] = []
-    with ProcessPoolExecutor(args.workers) as pool:
-        futures = [pool.submit(run_trial, s, j, (a, b), config, args.seed) for s, j in jobs]
-        for k, f in enumerate(futures, 1):
-            rows.append(f.result())
-            print(f"\r{k}/{len(jobs)} trials", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+    rows = run_trials(run_trial, sources, args, (a, b), config)
     if recorded:
         diffs = [
-            abs(r[f"len_{x}"] - recorded[(r["scenario"], r["start_index"], m)])
+            abs(r[f"len_{x}"] - recorded[(r["scenario"], r["start_index"], m)]["arc_length_mm"])
             for r in rows
             for x, m in (("a", a), ("b", b))
             if r[f"len_{x}"] is not None and (r["scenario"], r["start_index"], m) in recorded

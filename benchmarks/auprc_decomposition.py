@@ -38,13 +38,11 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
-from auprc_at_length import _paired, add_source_arguments, trial_sources
+from auprc_at_length import _paired, add_source_arguments, run_trials, trial_sources
 from scipy.spatial import cKDTree
 
 from anatomap.planner.config import EpisodeConfig
@@ -132,28 +130,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     a, b = args.methods.split(",")
     sources, config, recorded = trial_sources(args, (a, b))
-    recorded_auprc: dict[tuple[str, int, str], float] = {}
-    if args.run:
-        with open(args.run, encoding="utf-8") as fh:
-            for t in json.load(fh)["trials"]:
-                recorded_auprc[(t["scenario"], int(t["start_index"]), t["method"])] = t["auprc"]
-    jobs = [(s, j) for s in sources for j in range(args.starts)]
     t0 = time.perf_counter()
-    rows: list[dict[str, Any]] = []
-    with ProcessPoolExecutor(args.workers) as pool:
-        futures = [pool.submit(run_trial, s, j, (a, b), config, args.seed) for s, j in jobs]
-        for k, f in enumerate(futures, 1):
-            rows.append(f.result())
-            print(f"\r{k}/{len(jobs)} trials", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+    rows = run_trials(run_trial, sources, args, (a, b), config)
     if recorded:
         gaps = []
         for r in rows:
             for x, m in (("a", a), ("b", b)):
                 key = (r["scenario"], r["start_index"], m)
                 if r[f"{x}_reached"] and key in recorded:
-                    gaps.append(abs(r[f"{x}_length"] - recorded[key]))
-                    gaps.append(abs(r[f"{x}_map"] - recorded_auprc[key]))
+                    gaps.append(abs(r[f"{x}_length"] - recorded[key]["arc_length_mm"]))
+                    gaps.append(abs(r[f"{x}_map"] - recorded[key]["auprc"]))
         print(
             f"stopping lengths and AUPRC against {args.run}: {len(gaps)} compared, "
             f"largest difference {max(gaps, default=float('nan')):.3g}"
