@@ -18,7 +18,8 @@ map or the truth on sensed points, the map or ½ on the rest):
   record of the sensed tissue that infers nothing beyond it, a function of what was
   sensed alone;
 - ``fp_unsensed`` / ``fp_sensed``: healthy evaluation points the map rates above ½,
-  unsensed and sensed, and ``fp_far``: those more than 10 mm from every tumor point;
+  unsensed and sensed, and ``fp_far``: those of either kind more than 10 mm from every
+  tumor point;
 - ``tumor_below_half``: the share of tumor points the map rates at ½ or less.
 
 It prints paired differences B − A with BCa bootstrap 95 % CIs (and higher / lower
