@@ -199,28 +199,57 @@ def run_trials(
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+def parse_pair_arguments(argv: list[str] | None, description: str | None) -> argparse.Namespace:
+    """The options of a two-method replay: the trial source, ``--methods A,B`` (parsed
+    into ``args.pair``), ``--workers`` and ``--out``."""
+    ap = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawTextHelpFormatter
+    )
     add_source_arguments(ap)
     ap.add_argument("--methods", default="ours,gain-lesion", help="A,B (B is compared to A)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", help="also write the per-trial rows and summary here (JSON)")
     args = ap.parse_args(argv)
     a, b = args.methods.split(",")
+    args.pair = (a, b)
+    return args
+
+
+def report_reproduction(
+    rows: list[dict[str, Any]],
+    recorded: dict[tuple[str, int, str], dict[str, Any]],
+    args: argparse.Namespace,
+    fields: dict[str, str],
+    what: str,
+) -> None:
+    """Print how far the replayed ``rows`` are from the run's ``recorded`` trials: for
+    A and B (columns ``fields`` keys with ``{x}`` = ``a`` / ``b``) against the recorded
+    trial's ``fields`` values, over the trials the run recorded (None columns skipped)."""
+    if not recorded:
+        return
+    gaps = []
+    for r in rows:
+        for x, m in zip(("a", "b"), args.pair, strict=True):
+            rec = recorded.get((r["scenario"], r["start_index"], m))
+            if rec is None:
+                continue
+            for column, key in fields.items():
+                value = r[column.format(x=x)]
+                if value is not None:
+                    gaps.append(abs(value - rec[key]))
+    print(
+        f"{what} against {args.run}: {len(gaps)} compared, "
+        f"largest difference {max(gaps, default=float('nan')):.3g}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_pair_arguments(argv, __doc__)
+    a, b = args.pair
     sources, config, recorded = trial_sources(args, (a, b))
     t0 = time.perf_counter()
     rows = run_trials(run_trial, sources, args, (a, b), config)
-    if recorded:
-        diffs = [
-            abs(r[f"len_{x}"] - recorded[(r["scenario"], r["start_index"], m)]["arc_length_mm"])
-            for r in rows
-            for x, m in (("a", a), ("b", b))
-            if r[f"len_{x}"] is not None and (r["scenario"], r["start_index"], m) in recorded
-        ]
-        print(
-            f"stopping lengths against {args.run}: {len(diffs)} compared, "
-            f"largest difference {max(diffs, default=float('nan')):.3g} mm"
-        )
+    report_reproduction(rows, recorded, args, {"len_{x}": "arc_length_mm"}, "stopping lengths (mm)")
     both = [r for r in rows if r["len_a"] is not None and r["len_b"] is not None]
     ratio = sum(r["len_b"] for r in both) / sum(r["len_a"] for r in both)
     summary = {

@@ -35,7 +35,6 @@ The last line of output is JSON.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -43,7 +42,13 @@ import time
 from typing import Any
 
 import numpy as np
-from auprc_at_length import _paired, add_source_arguments, run_trials, trial_sources
+from auprc_at_length import (
+    _paired,
+    parse_pair_arguments,
+    report_reproduction,
+    run_trials,
+    trial_sources,
+)
 from scipy.spatial import cKDTree
 
 from anatomap.planner.config import EpisodeConfig
@@ -123,28 +128,13 @@ def run_trial(
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    add_source_arguments(ap)
-    ap.add_argument("--methods", default="ours,gain-lesion", help="A,B (B is compared to A)")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", help="also write the per-trial rows and summary here (JSON)")
-    args = ap.parse_args(argv)
-    a, b = args.methods.split(",")
+    args = parse_pair_arguments(argv, __doc__)
+    a, b = args.pair
     sources, config, recorded = trial_sources(args, (a, b))
     t0 = time.perf_counter()
     rows = run_trials(run_trial, sources, args, (a, b), config)
-    if recorded:
-        gaps = []
-        for r in rows:
-            for x, m in (("a", a), ("b", b)):
-                key = (r["scenario"], r["start_index"], m)
-                if r[f"{x}_reached"] and key in recorded:
-                    gaps.append(abs(r[f"{x}_length"] - recorded[key]["arc_length_mm"]))
-                    gaps.append(abs(r[f"{x}_map"] - recorded[key]["auprc"]))
-        print(
-            f"stopping lengths and AUPRC against {args.run}: {len(gaps)} compared, "
-            f"largest difference {max(gaps, default=float('nan')):.3g}"
-        )
+    fields = {"{x}_length": "arc_length_mm", "{x}_map": "auprc"}
+    report_reproduction(rows, recorded, args, fields, "stopping lengths and AUPRC")
     both = [r for r in rows if r["a_reached"] and r["b_reached"]]
     summary: dict[str, Any] = {
         "methods": [a, b],

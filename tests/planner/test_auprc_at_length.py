@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -13,17 +11,8 @@ from anatomap.planner.sensing.world import build_world
 from anatomap.planner.testing import tiny_config, tiny_scenario
 
 
-def _module():
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "auprc_at_length.py"
-    spec = importlib.util.spec_from_file_location("auprc_at_length", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_replay_stops_where_the_episode_does_and_runs_on_past_it() -> None:
-    aal = _module()
+def test_replay_stops_where_the_episode_does_and_runs_on_past_it(load_benchmark) -> None:
+    aal = load_benchmark("auprc_at_length")
     scn, cfg = tiny_scenario(), tiny_config()
     world = build_world(scn, cfg)
     for method in ("ours", "gain-lesion"):

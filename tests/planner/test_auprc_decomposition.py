@@ -3,10 +3,7 @@ follows the observed lattice, and its 2 × 2 scores are the documented ones."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -15,25 +12,9 @@ from anatomap.planner.metrics import auprc
 from anatomap.planner.sensing.world import build_world
 from anatomap.planner.testing import tiny_config, tiny_scenario
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
 
-
-def _module():
-    sys.path.insert(0, str(BENCH))  # as when run as a script: it imports auprc_at_length
-    try:
-        spec = importlib.util.spec_from_file_location(
-            "auprc_decomposition", BENCH / "auprc_decomposition.py"
-        )
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(BENCH))
-
-
-def test_decomposition_scores_the_evaluations_map_and_the_readings() -> None:
-    mod = _module()
+def test_decomposition_scores_the_evaluations_map_and_the_readings(load_benchmark) -> None:
+    mod = load_benchmark("auprc_decomposition")
     scn, cfg = tiny_scenario(), tiny_config()
     world = build_world(scn, cfg)
     for method in ("ours", "gain-lesion"):
@@ -63,8 +44,8 @@ def ep_observed(world, method, cfg):
     return ep.observed
 
 
-def test_sensed_mask_follows_the_lattice_points_inside_sensed_cones() -> None:
-    mod = _module()
+def test_sensed_mask_follows_the_lattice_points_inside_sensed_cones(load_benchmark) -> None:
+    mod = load_benchmark("auprc_decomposition")
     scn, cfg = tiny_scenario(), tiny_config()
     world = build_world(scn, cfg)
     ep = open_episode(world, "gain-lesion", cfg, 0, seed=4)

@@ -408,16 +408,10 @@ def test_session_routes_need_a_token(make_server) -> None:
 
 
 @pytest.mark.slow
-def test_robot_sim_equals_evaluate_at_paper_scale() -> None:
+def test_robot_sim_equals_evaluate_at_paper_scale(load_benchmark) -> None:
     """The full equivalence set: 3 synthetic layouts and 2 ingested phantoms × 2 starts,
     ours and gain-lookahead, paper-scale config (benchmarks/session_equivalence.py)."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "session_equivalence.py"
-    spec = importlib.util.spec_from_file_location("session_equivalence", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark("session_equivalence")
     assert module.main(["--methods", "ours,gain-lookahead"]) == 0
 
 
