@@ -200,7 +200,16 @@ class MapConfig(_Section):
         2.0, gt=0.0, le=5.0, description="Kernels are cut to zero beyond truncate · ℓ."
     )
     prior_variance: float = Field(
-        10.0, gt=0.0, le=1e6, description="Variance of the zero-mean Gaussian weight prior."
+        10.0, gt=0.0, le=1e6, description="Variance of the Gaussian weight prior."
+    )
+    prior_mean: float = Field(
+        0.0,
+        ge=-5.0,
+        le=5.0,
+        description="Mean of every weight's Gaussian prior (logit units per hinge). 0 (the "
+        "paper): tissue far from any data is at ½. Negative: unsensed tissue starts below ½ "
+        "(the features at a point sum to about 6 at the default lattice, so −0.5 is a "
+        "logit of about −3).",
     )
     update: Literal["coupled", "diagonal"] = Field(
         "coupled",
@@ -504,6 +513,14 @@ class GainLesionConfig(GainLookaheadConfig):
         description="Unsensed lattice points the map itself rates as more likely tumor than "
         "not (occupancy > 1/2, e.g. the map's extrapolation around a found lesion) count "
         "at least this tumor probability; 0: off (their calibrated occupancy).",
+    )
+    map_prior_mean: float | None = Field(
+        None,
+        ge=-5.0,
+        le=5.0,
+        description="This planner's map.prior_mean (the mean of every weight's prior): its "
+        "episodes' map starts unexplored tissue below ½ when negative; null: the run's "
+        "map.prior_mean.",
     )
     visibility_exponent: float = Field(
         0.0,

@@ -35,7 +35,7 @@ from anatomap.planner.mapping.ct_lesions import LesionRegister
 from anatomap.planner.mapping.information import unobserved_weights
 from anatomap.planner.metrics import auprc
 from anatomap.planner.planning import PlanContext, Planner, make_planner
-from anatomap.planner.planning.base import GroundTruth, TruthPlanner
+from anatomap.planner.planning.base import GroundTruth, TruthPlanner, map_config_for
 from anatomap.planner.scenario import Scenario
 from anatomap.planner.sensing.prior import CtPrior, ct_prior, prior_rng
 from anatomap.planner.sensing.world import SensingResult, World, build_world
@@ -267,7 +267,12 @@ class Episode:
         self.config = config
         self.planner = planner
         self.start = start
-        self.map = world.new_map()
+        self.map = world.new_map(map_config_for(planner, config.map))
+        #: The map's occupancy before any data at the lattice (None: ½ everywhere, a
+        #: zero-mean weight prior); planners read it as PlanContext.map_prior.
+        self.map_prior: NDArray[np.float64] | None = None
+        if self.map.config.prior_mean != 0.0:
+            self.map_prior = self.map.predict(world.phi, world.phi_sq)[0]
         self.observed = np.zeros(len(world.query_points_mm), dtype=bool)
         self._first_scratch = np.full(len(world.query_points_mm), -1, dtype=np.int64)
         #: Per lattice point: the sum of its looks' soft labels and their count, and
@@ -287,7 +292,11 @@ class Episode:
         self.g = np.zeros(world.graph.n)
         self._changed_points: NDArray[np.int64] | None = None
         self.ei = np.zeros(len(world.query_points_mm))
-        self.occ = np.full(len(world.query_points_mm), 0.5)
+        self.occ = (
+            np.full(len(world.query_points_mm), 0.5)
+            if self.map_prior is None
+            else self.map_prior.copy()
+        )
         self.std = np.zeros(len(world.query_points_mm))
         self.hideable: NDArray[np.bool_] | None = None
         # Incremental evaluation: hinges whose weights changed since the map was last
@@ -395,6 +404,7 @@ class Episode:
             hideable=self.hideable,
             positive=self.positive,
             ct_lesion_value=self._register_value(),
+            map_prior=self.map_prior,
         )
 
     def _register_value(self) -> NDArray[np.float64] | None:

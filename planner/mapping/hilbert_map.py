@@ -192,14 +192,14 @@ class HilbertMap:
         self.length_scale_mm = float(self.config.length_scale_factor * self.spacing_mm.mean())
         self.n_hinges = len(self.hinges_mm)
         m = self.n_hinges
-        self.mean = np.zeros(m)
+        self.mean = np.full(m, float(self.config.prior_mean))
         p0 = 1.0 / self.config.prior_variance
         self.precision, in_place = _initial_precision(self, p0)
         #: Scratch of the in-place update; None when the precision is not on the
         #: coupling pattern (then each update re-assembles it).
         self._where = np.full(m, -1, dtype=np.int64) if in_place else None
         self._diag = np.full(m, p0)
-        self._eta = np.zeros(m)
+        self._eta = p0 * self.mean  # the information vector P₀μ₀
         self._slot = np.full(m, -1, dtype=np.int64)  # hinge -> position in a local block
         self.n_updates = 0
         self.n_points_seen = 0

@@ -31,6 +31,7 @@ def unobserved_weights(
     point_volume_mm3: float,
     *,
     base_rate: float = 0.5,
+    prior: NDArray[np.floating] | None = None,
 ) -> NDArray[np.float64]:
     """Expected tumor volume each lattice point would add if sensed now (mm³).
 
@@ -39,28 +40,38 @@ def unobserved_weights(
     occupancy : (Q,) float — map occupancy mean μ at the query lattice, in [0, 1].
     observed : (Q,) bool — lattice points already inside a sensed cone.
     point_volume_mm3 : float — volume one lattice point stands for (``lattice_mm³``).
+    base_rate, prior : μ is recalibrated from the map's prior ``prior`` (None: ½) to
+        ``base_rate`` (:func:`calibrate`); the identity for ½ and None.
 
     Returns
     -------
     (Q,) float64 — ``v_q μ(q)`` where unobserved, 0 where observed.
     """
     mu = np.asarray(occupancy, dtype=np.float64)
-    if base_rate != 0.5:
-        mu = calibrate(mu, base_rate)
+    if base_rate != 0.5 or prior is not None:
+        mu = calibrate(mu, base_rate, prior)
     w = mu * np.asarray(point_volume_mm3, dtype=np.float64)
     return np.where(np.asarray(observed, dtype=bool), 0.0, w)
 
 
-def calibrate(occupancy: NDArray[np.floating], base_rate: float) -> NDArray[np.float64]:
-    """Replace the map's prior odds (1 : 1, μ = ½ where nothing is known) by a base rate.
+def calibrate(
+    occupancy: NDArray[np.floating],
+    base_rate: float,
+    prior: NDArray[np.floating] | None = None,
+) -> NDArray[np.float64]:
+    """Replace the map's prior odds by a base rate.
 
-    ``logit μ' = logit μ + logit ρ``: the map's posterior odds are its likelihood ratio
-    times its prior odds of 1, so this swaps in prior odds ``ρ : (1 − ρ)``. ``ρ = ½``
-    is the identity. Unexplored tissue then counts ``ρ``, tissue next to a found tumor
-    close to 1.
+    ``logit μ' = logit μ − logit π + logit ρ``: the map's posterior odds are its
+    likelihood ratio times its prior odds ``π : (1 − π)``, so this swaps in prior odds
+    ``ρ : (1 − ρ)``. ``prior`` is π per point (:attr:`PlanContext.map_prior`); None is
+    the zero-mean weight prior's π = ½. With π = ½, ``ρ = ½`` is the identity.
+    Unexplored tissue then counts ``ρ``, tissue next to a found tumor close to 1.
     """
     mu = np.clip(np.asarray(occupancy, dtype=np.float64), 1e-12, 1 - 1e-12)
     z = np.log(mu / (1 - mu)) + math.log(base_rate / (1 - base_rate))
+    if prior is not None:
+        pi = np.clip(np.asarray(prior, dtype=np.float64), 1e-12, 1 - 1e-12)
+        z = z - np.log(pi / (1 - pi))
     return np.asarray(1.0 / (1.0 + np.exp(-z)), dtype=np.float64)
 
 

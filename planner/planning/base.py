@@ -26,12 +26,13 @@ from numpy.typing import NDArray
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.config import EpisodeConfig, MapConfig
 from anatomap.planner.sensing.world import SensingGeometry
 
 __all__ = [
     "GoalPlanner",
     "GroundTruth",
+    "MapPriorPlanner",
     "PlanContext",
     "Planner",
     "PlannerFactory",
@@ -39,6 +40,7 @@ __all__ = [
     "choose_goal",
     "edge_ei_integral",
     "gain_per_distance",
+    "map_config_for",
     "unwind",
 ]
 
@@ -76,6 +78,11 @@ class PlanContext:
     #: ``prior.lesion_reference_diameter_mm`` (:class:`~anatomap.planner.mapping.
     #: ct_lesions.LesionRegister`, with ``prior.lesion_register``); None without one.
     ct_lesion_value: NDArray[np.float64] | None = None
+    #: (Q,) the map's occupancy before any data (its prior at the lattice); None: ½
+    #: everywhere (a zero-mean weight prior, the paper's). A planner that recalibrates
+    #: the map to a base rate swaps these prior odds out (:func:`~anatomap.planner.
+    #: mapping.information.calibrate`).
+    map_prior: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
@@ -128,6 +135,23 @@ class TruthPlanner(Planner, Protocol):
     uses_truth: bool
 
     def bind_truth(self, truth: GroundTruth) -> None: ...
+
+
+@runtime_checkable
+class MapPriorPlanner(Planner, Protocol):
+    """A planner that brings its own map prior: the episode builds its map from
+    :meth:`map_config` of the run's ``map`` settings (the lattice and kernel stay the
+    run's, so the world's cached features serve it)."""
+
+    def map_config(self, base: MapConfig) -> MapConfig: ...
+
+
+def map_config_for(planner: Planner, base: MapConfig) -> MapConfig:
+    """The map settings an episode of ``planner`` uses: its own (a
+    :class:`MapPriorPlanner`), else the run's."""
+    if isinstance(planner, MapPriorPlanner):
+        return planner.map_config(base)
+    return base
 
 
 #: Builds a planner for one episode from its configuration. Entry points of the

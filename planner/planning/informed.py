@@ -87,7 +87,7 @@ class GainRate(GoalPlanner):
         if self.settings.weight == "ei":  # the paper's EI, summed over a cone's unsensed part
             return np.where(ctx.observed, 0.0, ctx.ei) * vq
         return unobserved_weights(
-            ctx.occupancy, ctx.observed, vq, base_rate=self.settings.base_rate
+            ctx.occupancy, ctx.observed, vq, base_rate=self.settings.base_rate, prior=ctx.map_prior
         )
 
     def candidates_for(

@@ -49,7 +49,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from anatomap.planner.config import EpisodeConfig, GainLesionConfig
+from anatomap.planner.config import EpisodeConfig, GainLesionConfig, MapConfig
 from anatomap.planner.mapping.information import calibrate
 from anatomap.planner.planning.base import PlanContext
 from anatomap.planner.planning.informed import (
@@ -77,6 +77,12 @@ class GainLesion(GainLookahead):
         super().__init__(config)
         self._scarce: tuple[SensingGeometry, NDArray[np.float64]] | None = None
 
+    def map_config(self, base: MapConfig) -> MapConfig:
+        """The run's map settings with ``map_prior_mean`` when set (a
+        :class:`~anatomap.planner.planning.base.MapPriorPlanner`)."""
+        m = self.settings.map_prior_mean
+        return base if m is None else base.model_copy(update={"prior_mean": m})
+
     def near_evidence(self, ctx: PlanContext) -> NDArray[np.bool_]:
         """(Q,) bool: lattice points within ``evidence_radius_mm`` of a point whose
         readings say tumor (none when the caller tracks no readings)."""
@@ -88,7 +94,7 @@ class GainLesion(GainLookahead):
     def weights(self, ctx: PlanContext) -> NDArray[np.float64]:
         s = self.settings
         vq = ctx.config.map.lattice_mm**3
-        mu = calibrate(ctx.occupancy, s.base_rate)
+        mu = calibrate(ctx.occupancy, s.base_rate, ctx.map_prior)
         if s.floor == "all":
             mu = np.maximum(mu, s.base_rate)
         elif s.floor == "hideable":

@@ -40,7 +40,8 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from anatomap.planner.caching import EDGE_POSES_CACHE_SIZE, WORLD_CACHE_SIZE, BoundedCache
-from anatomap.planner.config import EpisodeConfig, SensorConfig
+from anatomap.planner.config import EpisodeConfig, MapConfig, SensorConfig
+from anatomap.planner.errors import ConfigError
 from anatomap.planner.geometry.cone import Cone, LatticeIndex
 from anatomap.planner.geometry.points import lattice_points
 from anatomap.planner.kernels import chunk_candidates, cone_point_hits, csr_rows_union
@@ -50,6 +51,14 @@ from anatomap.planner.scenario import LABEL_ORGAN, LABEL_TUMOR, Scenario, Worksp
 from anatomap.planner.search import Graph
 
 __all__ = ["SensingGeometry", "SensingResult", "World", "build_world", "reading_likelihood"]
+
+
+#: The map settings the world's cached features depend on.
+_FEATURE_FIELDS = ("hinges", "hinge_layout", "length_scale_factor", "truncate", "lattice_mm")
+
+
+def _same_features(a: MapConfig, b: MapConfig) -> bool:
+    return all(getattr(a, f) == getattr(b, f) for f in _FEATURE_FIELDS)
 
 
 @dataclass
@@ -289,9 +298,18 @@ class World:
         self.new_map()
         return self
 
-    def new_map(self) -> HilbertMap:
+    def new_map(self, config: MapConfig | None = None) -> HilbertMap:
+        """An empty map over the anatomy box, with the run's map settings or
+        ``config`` (whose lattice and kernel must be the run's: the world's features
+        are computed with them)."""
+        cfg = self.config.map if config is None else config
+        if config is not None and not _same_features(cfg, self.config.map):
+            raise ConfigError(
+                "a planner's map must keep the run's lattice and kernel (map.hinges, "
+                "hinge_layout, length_scale_factor, truncate, lattice_mm)"
+            )
         a = self.scenario.anatomy
-        return HilbertMap(a.box_min_mm, a.box_max_mm, self.config.map)
+        return HilbertMap(a.box_min_mm, a.box_max_mm, cfg)
 
     @property
     def query_tree(self) -> cKDTree:

@@ -53,6 +53,15 @@ def test_calibration_swaps_the_prior_odds():
     np.testing.assert_allclose(calibrate(OCC, 0.5), np.clip(OCC, 0, 1 - 1e-12))
     w = unobserved_weights(OCC, OBS, 1.0, base_rate=0.1)
     assert w[1] == 0.0 and w[2] == pytest.approx(0.5)
+    # A map whose prior is π (not ½): μ = π is "nothing known" and becomes ρ; μ = 0.5
+    # against π = 0.25 is odds 3 × (1/9) = 1/3 → ¼.
+    pi = np.array([0.25, 0.25, 0.4])
+    np.testing.assert_allclose(calibrate(np.array([0.25, 0.5, 0.4]), 0.1, pi), [0.1, 0.25, 0.1])
+    np.testing.assert_allclose(calibrate(OCC, 0.5, np.full(len(OCC), 0.5)), calibrate(OCC, 0.5))
+    w = unobserved_weights(
+        np.array([0.25, 0.5]), np.zeros(2, bool), 2.0, base_rate=0.1, prior=np.array([0.25, 0.25])
+    )
+    np.testing.assert_allclose(w, [0.2, 0.5])
 
 
 @pytest.mark.parametrize(

@@ -56,3 +56,34 @@ def test_features_are_truncated_and_sparse():
     assert phi.nnz < m.n_hinges / 10
     assert d.max() <= m.config.truncate * m.length_scale_mm + 1e-9
     assert phi.data == pytest.approx(np.exp(-(d**2) / (2 * m.length_scale_mm**2)))
+
+
+@pytest.mark.parametrize("scope", ["local", "global"])
+def test_prior_mean_sets_unexplored_tissue_and_enters_the_posterior(scope):
+    # map.prior_mean m: every weight starts at m, so far from data the logit is
+    # m · Σφ with variance prior_variance · Σφ², read through the probit.
+    cfg = MapConfig(hinges=(8, 8, 8), prior_mean=-0.5, scope=scope, em_iterations=6, cg_rtol=1e-10)
+    m = HilbertMap(np.zeros(3), np.full(3, 70.0), cfg)
+    far = np.array([[60.0, 60.0, 60.0], [55.0, 62.0, 58.0]])
+    phi_far = m.features(far)
+    s1 = np.asarray(phi_far.sum(axis=1)).ravel()
+    s2 = np.asarray(phi_far.multiply(phi_far).sum(axis=1)).ravel()
+    kappa = 1.0 / np.sqrt(1.0 + np.pi * cfg.prior_variance * s2 / 8.0)
+    expect = 1.0 / (1.0 + np.exp(0.5 * s1 * kappa))
+    p0, _ = m.predict(phi_far)
+    assert p0 == pytest.approx(expect)
+    assert np.all(p0 < 0.5)
+    # Data in one corner: the posterior mean solves P μ = P₀ μ₀ + Φᵀ(y − ½) and the
+    # tracked information vector is that right-hand side.
+    x = lattice_points(np.zeros(3), np.full(3, 25.0), 4.0)
+    y = np.linalg.norm(x - 12.0, axis=1) < 6.0
+    phi = m.features(x)
+    m.update(phi, y)
+    rhs = -0.5 / cfg.prior_variance + np.asarray(phi.T @ (y - 0.5)).ravel()
+    assert m._eta == pytest.approx(rhs)
+    resid = m.precision @ m.mean - rhs
+    assert np.abs(resid).max() < 1e-6 * np.abs(rhs).max()
+    # Weights no data touched keep the prior mean; far tissue keeps its prior value.
+    untouched = np.setdiff1d(np.arange(m.n_hinges), phi.indices)
+    assert np.all(m.mean[untouched] == -0.5)
+    assert m.predict(phi_far)[0] == pytest.approx(p0)

@@ -207,3 +207,40 @@ def test_map_positive_probability_trusts_the_map_where_it_says_tumor():
     assert np.all(w[observed] == 0.0)
     low = ~observed & ~hi & ~far & (d > 8.0)
     np.testing.assert_allclose(w[low], base[low])  # the rest is untouched
+
+
+def test_gain_lesion_brings_its_own_map_prior():
+    # methods.gain_lesion.map_prior_mean: gain-lesion's episodes build their map with that
+    # weight prior mean; other methods keep the run's; the planner sees the map's prior.
+    cfg = tiny_config(methods={"gain_lesion": {"map_prior_mean": -0.5, "floor": "off"}})
+    world = build_world(tiny_scenario(), cfg)
+    ep = open_episode(world, "gain-lesion", cfg, 0, seed=1)
+    assert ep.map.config.prior_mean == -0.5
+    ctx = ep.context()
+    prior = ctx.map_prior
+    assert prior is not None and np.all(prior < 0.5)
+    np.testing.assert_allclose(prior, ep.map.predict(world.phi, world.phi_sq)[0])
+    np.testing.assert_array_equal(ctx.occupancy, prior)  # before any data: the prior
+    other = open_episode(world, "ours", cfg, 0, seed=1)
+    assert other.map.config.prior_mean == 0.0 and other.context().map_prior is None
+    # Tissue where the map still says its prior is worth the base rate (without the
+    # floor); read as if the prior were ½ it would be worth less.
+    planner = GainLesion(cfg)
+    vq = cfg.map.lattice_mm**3
+    rho = cfg.methods.gain_lesion.base_rate
+    free = ~ctx.observed  # the start pose's looks are not yet in the map
+    assert free.sum() > 0.9 * len(free)
+    np.testing.assert_allclose(planner.weights(ctx)[free], rho * vq)
+    assert np.all(planner.weights(_ctx(world, cfg, occ=prior.copy())) < 0.9 * rho * vq)
+    res = run_episode(tiny_scenario(), "gain-lesion", config=cfg, seed=3)
+    assert res.reached
+
+
+def test_a_planner_map_must_keep_the_world_lattice():
+    from anatomap.planner.errors import ConfigError
+
+    cfg = tiny_config()
+    world = World(tiny_scenario(), cfg)
+    with pytest.raises(ConfigError, match="lattice and kernel"):
+        world.new_map(cfg.map.model_copy(update={"hinges": (8, 8, 6)}))
+    assert world.new_map(cfg.map.model_copy(update={"prior_mean": -1.0})).mean[0] == -1.0
