@@ -347,11 +347,19 @@ class Episode:
     def apply_prior(self, prior: CtPrior) -> None:
         """Fit the map to a CT prior before the first look: the prior's soft labels on
         the lattice points it covers enter as pseudo-observations of weight
-        ``prior.confidence`` (see :mod:`anatomap.planner.sensing.prior`)."""
+        ``prior.confidence`` (see :mod:`anatomap.planner.sensing.prior`). A label is the
+        CT's odds against the base rate, so over a map whose own prior is π (not ½:
+        :attr:`map_prior`) it becomes ``σ(logit y + logit π)``: a CT at the base rate
+        says what the map already assumes."""
         rows = prior.rows
         if len(rows):
             weights = np.full(len(rows), self.config.prior.confidence)
-            self.map.update(self.world.phi[rows], prior.soft_labels[rows], weights=weights)
+            labels = prior.soft_labels[rows]
+            if self.map_prior is not None:  # the CT's odds on top of the map's prior odds
+                pi = np.clip(self.map_prior[rows], 1e-12, 1 - 1e-12)
+                y = np.clip(labels, 1e-12, 1 - 1e-12)
+                labels = 1.0 / (1.0 + (1.0 - y) * (1.0 - pi) / (y * pi))
+            self.map.update(self.world.phi[rows], labels, weights=weights)
         self.prior = prior
         self._stale = None
         cfg = self.config.prior

@@ -337,3 +337,26 @@ def test_positive_weight_is_the_class_weight_of_tumor_evidence() -> None:
         np.testing.assert_allclose(out[10.0, evidence] / out[1.0, evidence], [10.0, 1.0, 5.5])
     np.testing.assert_allclose(out[1.0, "per-point"], [25.0, 25.0, 25.0])
     assert preset("paper").map.positive_weight == 1.0
+
+
+def test_ct_labels_sit_on_the_map_prior_odds() -> None:
+    """Over a map whose own prior is π (gain-lesion's map_prior_mean), a CT label y (the
+    CT's odds against the base rate) enters as σ(logit y + logit π): y = ½ says π."""
+    cfg = tiny_config(
+        prior={"source": "ct", "registration_sigma_mm": 0.0},
+        methods={"gain_lesion": {"map_prior_mean": -1.0}},
+    )
+    world = build_world(tiny_scenario(), cfg)
+    ep = open_episode(world, "gain-lesion", cfg, 0, seed=4)
+    assert ep.prior is not None and ep.map_prior is not None and len(ep.prior.rows)
+    rows, pi = ep.prior.rows, ep.map_prior[ep.prior.rows]
+    y = ep.prior.soft_labels[rows]
+    expect = 1.0 / (1.0 + np.exp(-(np.log(y / (1 - y)) + np.log(pi / (1 - pi)))))
+    fresh = world.new_map(ep.map.config)
+    fresh.update(world.phi[rows], expect, weights=np.full(len(rows), cfg.prior.confidence))
+    np.testing.assert_allclose(ep.map.mean, fresh.mean, atol=1e-5)  # CG to its tolerance
+    cold = open_episode(world, "gain-lesion", cfg.replace(prior={"source": "none"}), 0, seed=4)
+    occ, _ = ep.map.predict(world.phi, world.phi_sq)
+    occ0, _ = cold.map.predict(world.phi, world.phi_sq)
+    lab = world.query_labels
+    assert occ[lab].mean() > occ0[lab].mean() + 0.1  # the CT still raises the tumors
