@@ -515,11 +515,12 @@ class GainLesionConfig(GainLookaheadConfig):
         "at least this tumor probability; 0: off (their calibrated occupancy).",
     )
     map_prior_mean: float | None = Field(
-        None,
+        -1.0,
         ge=-5.0,
         le=5.0,
-        description="This planner's map.prior_mean (the mean of every weight's prior): its "
-        "episodes' map starts unexplored tissue below ½ when negative; null: the run's "
+        description="This planner's map.prior_mean (the mean of every weight's prior): "
+        "tumor is rare, so its episodes' map starts unexplored tissue below ½ (−1: about "
+        "0.15 at the default lattice) instead of the paper's ½; null: the run's "
         "map.prior_mean.",
     )
     visibility_exponent: float = Field(

@@ -668,7 +668,9 @@ class Episode:
         vq = self.config.map.lattice_mm**3
         rows = self._changed_points
         self._stop_iter += 1
-        new_w = unobserved_weights(self.occ, self.observed, vq)
+        # The map's odds against its own prior (½ under the zero-mean prior), so the
+        # measures start at their prior values whatever the map's prior.
+        new_w = unobserved_weights(self.occ, self.observed, vq, prior=self.map_prior)
         if (
             self._stop_w is None
             or self._stop_gain is None

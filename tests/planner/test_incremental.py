@@ -13,6 +13,7 @@ import pytest
 
 from anatomap.planner.episode.loop import open_episode
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
+from anatomap.planner.mapping.information import calibrate
 from anatomap.planner.sensing.world import build_world
 from anatomap.planner.stopping import map_stop_measures
 from anatomap.planner.testing import (
@@ -30,6 +31,7 @@ from anatomap.planner.testing import (
         ("gain-rate", "per-point", {}),
         ("ours", "per-look", {}),
         ("gain-rate", "per-mm", {"miss_rate_deep": 0.3, "false_positive_rate": 0.02}),
+        ("gain-lesion", "per-point", {}),  # a map with its own prior (map_prior_mean)
     ],
 )
 def test_incremental_map_view_is_exact(method: str, evidence: str, sensor: dict) -> None:
@@ -51,7 +53,10 @@ def test_incremental_map_view_is_exact(method: str, evidence: str, sensor: dict)
         assert ep.ei_known.any() == (evidence == "per-point")
         np.testing.assert_array_equal(ep.ei, ei)
         np.testing.assert_array_equal(ep.g, vertex_values(world.incidence, ei))
-        resid, cone = map_stop_measures(world.incidence, ep.occ, ep.observed, 1.0)
+        # The stop measures read the map's odds against its own prior (½ by default).
+        occ = ep.occ if ep.map_prior is None else calibrate(ep.occ, 0.5, ep.map_prior)
+        assert (ep.map_prior is None) == (method != "gain-lesion")
+        resid, cone = map_stop_measures(world.incidence, occ, ep.observed, 1.0)
         r2, c2 = ep.stop_measures()
         vq = cfg.map.lattice_mm**3
         assert r2 == pytest.approx(resid * vq, rel=1e-9)

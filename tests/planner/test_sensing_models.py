@@ -313,7 +313,7 @@ def test_relative_probability_keeps_a_lesion_blurred_below_min_probability() -> 
         assert b[i] > 0.5 * b[near].max() - 1e-12
     assert len(rel.rows) < 0.5 * len(q)  # not the halo
     assert np.all(rel.soft_labels[rel.rows] > 0.5)  # above the base rate: tumor evidence
-    ep = open_episode(world, "gain-lesion", cfg2, 0, 0)
+    ep = open_episode(world, "gain-rate", cfg2, 0, 0)  # a map with the ½ prior
     ep.apply_prior(rel)
     occ, _ = ep.map.predict(world.phi[tumor])
     assert float(np.mean(occ)) > 0.5
