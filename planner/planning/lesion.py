@@ -31,6 +31,14 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
   ``hideable`` applies the floor only where a whole untouched tumor of
   ``stop.min_tumor_radius_mm`` could hide.
 
+- **Map prior** (``map_prior_mean``, −1). Tumor is rare, so the planner's map gives
+  every weight a prior mean of −1 (``map.prior_mean``; the paper and every other method:
+  0), and unsensed tissue starts near 0.15 instead of ½. The map's extrapolation into
+  tissue nobody sensed then no longer rates healthy tissue as tumor (the AUPRC it lost
+  at its shorter stop, issue 10). The weights above read the map's odds against that
+  prior (:attr:`PlanContext.map_prior`, :func:`calibrate`), so unexplored tissue is
+  still worth ρ.
+
 - **CT lesions** (with a CT prior and ``prior.lesion_register``, the default then): an
   unsensed point is worth at least its value to the CT's lesions not yet found
   (:attr:`PlanContext.ct_lesion_value`, see
