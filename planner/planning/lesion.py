@@ -19,7 +19,7 @@ gain-* planners, which all lose there).
 
 The planner is :class:`~anatomap.planner.planning.informed.GainLookahead` with the
 map's value of unsensed tissue corrected in two ways, from the sensor's own record
-(no ground truth):
+(no ground truth), and a map of its own:
 
 - **Readings.** An unsensed lattice point within ``evidence_radius_mm`` (8 mm) of a
   point whose readings say tumor (:attr:`PlanContext.positive`: the mean soft label of

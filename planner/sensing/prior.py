@@ -208,7 +208,9 @@ def soft_labels(probability: NDArray[np.float64], base_rate: float) -> NDArray[n
     """The map's soft labels of CT tumor probabilities ``probability``: the CT's odds
     against the base rate ρ, ``y = σ(logit b − logit ρ)``. The map's uninformed 1:1 prior
     stands for unexplored tissue at the base rate (as gain-rate's calibration reads it),
-    so b = ρ gives ½ (no information), b ≫ ρ a label near 1 and b < ρ one below ½."""
+    so b = ρ gives ½ (no information), b ≫ ρ a label near 1 and b < ρ one below ½. Over a
+    map with its own prior π (``map.prior_mean``), :meth:`Episode.apply_prior
+    <anatomap.planner.episode.loop.Episode.apply_prior>` puts these odds on π's."""
     b = np.clip(probability, 1e-6, 1.0 - 1e-3)
     logit = np.log(b / (1.0 - b)) - np.log(base_rate / (1.0 - base_rate))
     return np.asarray(1.0 / (1.0 + np.exp(-logit)), dtype=np.float64)
