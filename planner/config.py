@@ -328,6 +328,12 @@ class PlannerConfig(_Section):
         "λ · |E| / mean EI on E, additive along a path, λ in EI (≈ λ_integral / |E|²).",
     )
     xi: float = Field(0.01, ge=0.0, le=1.0, description="Exploration parameter ξ of EI.")
+    ei_occupancy: Literal["posterior", "against-prior"] = Field(
+        "posterior",
+        description="The occupancy EI scores: posterior (the paper), the map's; "
+        "against-prior, the map's odds against its own prior (map.prior_mean), i.e. ½ "
+        "where nothing is known whatever the prior. The identity under the zero-mean prior.",
+    )
     replan_mm: float = _mm(
         60.0,
         0.0,

@@ -32,7 +32,7 @@ from anatomap.planner.errors import ConfigError
 from anatomap.planner.kernels import csc_columns_matvec, first_looks
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
 from anatomap.planner.mapping.ct_lesions import LesionRegister
-from anatomap.planner.mapping.information import unobserved_weights
+from anatomap.planner.mapping.information import calibrate, unobserved_weights
 from anatomap.planner.metrics import auprc
 from anatomap.planner.planning import PlanContext, Planner, make_planner
 from anatomap.planner.planning.base import GroundTruth, TruthPlanner, map_config_for
@@ -629,11 +629,16 @@ class Episode:
             rows = w.points_touching(stale)
             p, std = self.occ.copy(), self.std.copy()
             p[rows], std[rows] = self.map.predict_rows(w.phi, w.phi_sq, rows)
-        best = float(p.max())
         self._changed_points = rows  # where the occupancy changed (None: anywhere)
+        # What EI scores: the occupancy, or (planner.ei_occupancy = against-prior) its odds
+        # against the map's own prior, ½ where nothing is known.
+        q = p
+        if self.map_prior is not None and self.config.planner.ei_occupancy == "against-prior":
+            q = calibrate(p, 0.5, self.map_prior)
+        best = float(q.max())
         known = self.observed_is_known
         if rows is None or best != self._best_f:
-            ei = expected_improvement(p, std, best, xi)
+            ei = expected_improvement(q, std, best, xi)
             rows = None
             if known:
                 ei[self.observed] = 0.0
@@ -642,7 +647,7 @@ class Episode:
                 newly = np.flatnonzero(self.observed & ~self._ei_observed)
                 rows = _union(rows, newly, len(self.observed))
             ei = self.ei.copy()
-            ei[rows] = expected_improvement(p[rows], std[rows], best, xi)
+            ei[rows] = expected_improvement(q[rows], std[rows], best, xi)
             if known:
                 ei[rows[self.observed[rows]]] = 0.0
         self._ei_observed = self.observed.copy()

@@ -25,19 +25,25 @@ from anatomap.planner.testing import (
 
 
 @pytest.mark.parametrize(
-    ("method", "evidence", "sensor"),
+    ("method", "evidence", "sensor", "prior_mean"),
     [
-        ("ours", "per-point", {}),
-        ("gain-rate", "per-point", {}),
-        ("ours", "per-look", {}),
-        ("gain-rate", "per-mm", {"miss_rate_deep": 0.3, "false_positive_rate": 0.02}),
-        ("gain-lesion", "per-point", {}),  # a map with its own prior (map_prior_mean)
+        ("ours", "per-point", {}, 0.0),
+        ("gain-rate", "per-point", {}, 0.0),
+        ("ours", "per-look", {}, 0.0),
+        ("gain-rate", "per-mm", {"miss_rate_deep": 0.3, "false_positive_rate": 0.02}, 0.0),
+        ("gain-lesion", "per-point", {}, 0.0),  # a map with its own prior (map_prior_mean)
+        ("ours", "per-point", {}, -1.0),  # the run's map prior, EI against it
     ],
 )
-def test_incremental_map_view_is_exact(method: str, evidence: str, sensor: dict) -> None:
+def test_incremental_map_view_is_exact(
+    method: str, evidence: str, sensor: dict, prior_mean: float
+) -> None:
     scn = tiny_scenario()
     cfg = tiny_config(
-        stop={"rule": "map", "max_iterations": 12}, map={"evidence": evidence}, sensor=sensor
+        stop={"rule": "map", "max_iterations": 12},
+        map={"evidence": evidence, "prior_mean": prior_mean},
+        sensor=sensor,
+        planner={"ei_occupancy": "against-prior" if prior_mean else "posterior"},
     )
     world = build_world(scn, cfg)
     ep = open_episode(world, method, cfg, 0, seed=1)
@@ -48,14 +54,17 @@ def test_incremental_map_view_is_exact(method: str, evidence: str, sensor: dict)
         p, std = ep.map.predict(world.phi, world.phi_sq)
         np.testing.assert_array_equal(ep.occ, p)
         np.testing.assert_array_equal(ep.std, std)
-        ei = expected_improvement(p, std, float(p.max()), cfg.planner.xi)
+        # EI scores the map's odds against its prior (½ where nothing is known).
+        against = cfg.planner.ei_occupancy == "against-prior" and ep.map_prior is not None
+        q = calibrate(p, 0.5, ep.map_prior) if against else p
+        ei = expected_improvement(q, std, float(q.max()), cfg.planner.xi)
         ei[ep.ei_known] = 0.0  # noiseless per-point evidence: sensed points are known
         assert ep.ei_known.any() == (evidence == "per-point")
         np.testing.assert_array_equal(ep.ei, ei)
         np.testing.assert_array_equal(ep.g, vertex_values(world.incidence, ei))
         # The stop measures read the map's odds against its own prior (½ by default).
         occ = ep.occ if ep.map_prior is None else calibrate(ep.occ, 0.5, ep.map_prior)
-        assert (ep.map_prior is None) == (method != "gain-lesion")
+        assert (ep.map_prior is None) == (method != "gain-lesion" and prior_mean == 0.0)
         resid, cone = map_stop_measures(world.incidence, occ, ep.observed, 1.0)
         r2, c2 = ep.stop_measures()
         vq = cfg.map.lattice_mm**3
