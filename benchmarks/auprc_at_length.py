@@ -101,9 +101,32 @@ def _at(curve: list[tuple[float, float]], length_mm: float) -> float:
     return value
 
 
-def run_trial(
-    source: ScenarioSource, j: int, methods: tuple[str, str], config: dict[str, Any], seed: int
+def measure_pair(
+    world: World, cfg: EpisodeConfig, methods: tuple[str, str], start: int, seed: int
 ) -> dict[str, Any]:
+    """One trial: both methods' stopping lengths and their AUPRC at each of them."""
+    a, b = methods
+    la, ca = _curve(world, a, cfg, start, seed, 0.0)
+    lb, cb = _curve(world, b, cfg, start, seed, la if la is not None else 0.0)
+    if la is not None and lb is not None and lb > la:
+        la, ca = _curve(world, a, cfg, start, seed, lb)
+    rec: dict[str, Any] = {"len_a": la, "len_b": lb}
+    if la is not None and lb is not None:
+        rec.update(a_at_a=_at(ca, la), b_at_a=_at(cb, la), a_at_b=_at(ca, lb), b_at_b=_at(cb, lb))
+    return rec
+
+
+def _trial_job(
+    measure: Callable[..., dict[str, Any]],
+    source: ScenarioSource,
+    j: int,
+    methods: tuple[str, str],
+    config: dict[str, Any],
+    seed: int,
+) -> dict[str, Any]:
+    """One trial in a worker: the scenario's world, the evaluation's seed and start for
+    start index ``j`` (:func:`trial_start`), then ``measure(world, cfg, methods, start,
+    seed)``'s columns after the trial's key."""
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):
@@ -111,17 +134,8 @@ def run_trial(
         cfg = EpisodeConfig.from_dict(config)
         world = build_world(scenario, cfg)
         s, start = trial_start(scenario, seed, j)
-        a, b = methods
-        la, ca = _curve(world, a, cfg, start, s, 0.0)
-        lb, cb = _curve(world, b, cfg, start, s, la if la is not None else 0.0)
-        if la is not None and lb is not None and lb > la:
-            la, ca = _curve(world, a, cfg, start, s, lb)
         rec: dict[str, Any] = {"scenario": scenario.id, "start_index": j, "seed": s}
-        rec.update(len_a=la, len_b=lb)
-        if la is not None and lb is not None:
-            rec.update(
-                a_at_a=_at(ca, la), b_at_a=_at(cb, la), a_at_b=_at(ca, lb), b_at_b=_at(cb, lb)
-            )
+        rec.update(measure(world, cfg, methods, start, s))
         return rec
 
 
@@ -180,18 +194,21 @@ def trial_sources(
 
 
 def run_trials(
-    trial: Callable[..., dict[str, Any]],
+    measure: Callable[..., dict[str, Any]],
     sources: list[ScenarioSource],
     args: argparse.Namespace,
     methods: tuple[str, str],
     config: dict[str, Any],
 ) -> list[dict[str, Any]]:
-    """``trial(source, start index, methods, config, seed)`` for every start of every
-    source, on ``args.workers`` processes, with a count on stderr; rows in job order."""
+    """``measure(world, cfg, methods, start, seed)`` (see :func:`_trial_job`) for every
+    start of every source, on ``args.workers`` processes, with a count on stderr; rows
+    in job order."""
     jobs = [(s, j) for s in sources for j in range(args.starts)]
     rows: list[dict[str, Any]] = []
     with ProcessPoolExecutor(args.workers) as pool:
-        futures = [pool.submit(trial, s, j, methods, config, args.seed) for s, j in jobs]
+        futures = [
+            pool.submit(_trial_job, measure, s, j, methods, config, args.seed) for s, j in jobs
+        ]
         for k, f in enumerate(futures, 1):
             rows.append(f.result())
             print(f"\r{k}/{len(jobs)} trials", end="", file=sys.stderr, flush=True)
@@ -243,12 +260,36 @@ def report_reproduction(
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_pair_arguments(argv, __doc__)
-    a, b = args.pair
-    sources, config, recorded = trial_sources(args, (a, b))
+def replay_pair(
+    argv: list[str] | None, description: str | None, measure: Callable[..., dict[str, Any]]
+) -> tuple[
+    argparse.Namespace, list[dict[str, Any]], dict[tuple[str, int, str], dict[str, Any]], float
+]:
+    """A two-method replay's common part: its options (:func:`parse_pair_arguments`),
+    its trials (:func:`trial_sources`), ``measure`` run on each (:func:`run_trials`).
+    Returns the options, the rows, the run's recorded trials and the wall seconds."""
+    args = parse_pair_arguments(argv, description)
+    sources, config, recorded = trial_sources(args, args.pair)
     t0 = time.perf_counter()
-    rows = run_trials(run_trial, sources, args, (a, b), config)
+    rows = run_trials(measure, sources, args, args.pair, config)
+    return args, rows, recorded, time.perf_counter() - t0
+
+
+def write_summary(
+    args: argparse.Namespace, summary: dict[str, Any], rows: list[dict[str, Any]]
+) -> int:
+    """Write ``--out`` (the summary and the per-trial rows, JSON) and print the summary
+    as the last stdout line; returns the exit code."""
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            json.dump({"summary": summary, "rows": rows}, fh, indent=1)
+    print(json.dumps(summary))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, rows, recorded, wall = replay_pair(argv, __doc__, measure_pair)
+    a, b = args.pair
     report_reproduction(rows, recorded, args, {"len_{x}": "arc_length_mm"}, "stopping lengths (mm)")
     both = [r for r in rows if r["len_a"] is not None and r["len_b"] is not None]
     ratio = sum(r["len_b"] for r in both) / sum(r["len_a"] for r in both)
@@ -260,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         "at_a_stop": _paired(both, "a_at_a", "b_at_a"),
         "at_b_stop": _paired(both, "a_at_b", "b_at_b"),
         "at_own_stops": _paired(both, "a_at_a", "b_at_b"),
-        "wall_seconds": time.perf_counter() - t0,
+        "wall_seconds": wall,
         "load_average": os.getloadavg(),
     }
     for key, label in (
@@ -273,11 +314,7 @@ def main(argv: list[str] | None = None) -> int:
             f"ΔAUPRC ({label}): {s['diff']:+.3f} [{s['ci_low']:+.3f}, {s['ci_high']:+.3f}], "
             f"{b} higher/lower {s['b_higher']}/{s['b_lower']} of {s['n']}"
         )
-    if args.out:
-        with open(args.out, "w", encoding="utf-8") as fh:
-            json.dump({"summary": summary, "rows": rows}, fh, indent=1)
-    print(json.dumps(summary))
-    return 0
+    return write_summary(args, summary, rows)
 
 
 if __name__ == "__main__":

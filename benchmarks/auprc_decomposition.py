@@ -35,27 +35,18 @@ The last line of output is JSON.
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import time
 from typing import Any
 
 import numpy as np
-from auprc_at_length import (
-    _paired,
-    parse_pair_arguments,
-    report_reproduction,
-    run_trials,
-    trial_sources,
-)
+from auprc_at_length import _paired, replay_pair, report_reproduction, write_summary
 from scipy.spatial import cKDTree
 
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.episode.loop import open_episode
-from anatomap.planner.evaluation.sweep import ScenarioSource, trial_start
 from anatomap.planner.metrics import auprc
-from anatomap.planner.sensing.world import World, build_world
+from anatomap.planner.sensing.world import World
 
 #: Healthy points farther than this from every tumor point count as ``fp_far`` (mm).
 FAR_MM = 10.0
@@ -110,29 +101,20 @@ def decompose(world: World, method: str, cfg: EpisodeConfig, start: int, seed: i
     }
 
 
-def run_trial(
-    source: ScenarioSource, j: int, methods: tuple[str, str], config: dict[str, Any], seed: int
+def measure_pair(
+    world: World, cfg: EpisodeConfig, methods: tuple[str, str], start: int, seed: int
 ) -> dict[str, Any]:
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(1):
-        scenario = source.load()
-        cfg = EpisodeConfig.from_dict(config)
-        world = build_world(scenario, cfg)
-        s, start = trial_start(scenario, seed, j)
-        rec: dict[str, Any] = {"scenario": scenario.id, "start_index": j, "seed": s}
-        for key, m in zip(("a", "b"), methods, strict=True):
-            for name, value in decompose(world, m, cfg, start, s).items():
-                rec[f"{key}_{name}"] = value
-        return rec
+    """One trial: :func:`decompose` of each method, its columns prefixed a_ and b_."""
+    rec: dict[str, Any] = {}
+    for key, m in zip(("a", "b"), methods, strict=True):
+        for name, value in decompose(world, m, cfg, start, seed).items():
+            rec[f"{key}_{name}"] = value
+    return rec
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_pair_arguments(argv, __doc__)
+    args, rows, recorded, wall = replay_pair(argv, __doc__, measure_pair)
     a, b = args.pair
-    sources, config, recorded = trial_sources(args, (a, b))
-    t0 = time.perf_counter()
-    rows = run_trials(run_trial, sources, args, (a, b), config)
     fields = {"{x}_length": "arc_length_mm", "{x}_map": "auprc"}
     report_reproduction(rows, recorded, args, fields, "stopping lengths and AUPRC")
     both = [r for r in rows if r["a_reached"] and r["b_reached"]]
@@ -146,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             for x, m in (("a", a), ("b", b))
         },
         "paired": {k: _paired(both, f"a_{k}", f"b_{k}") for k in MEASURES},
-        "wall_seconds": time.perf_counter() - t0,
+        "wall_seconds": wall,
         "load_average": os.getloadavg(),
     }
     print(f"{len(both)} trials both reached; length ratio {b}/{a} {summary['length_ratio']:.3f}")
@@ -158,11 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             f"[{p['ci_low']:+.3f}, {p['ci_high']:+.3f}], "
             f"higher/lower {p['b_higher']}/{p['b_lower']}"
         )
-    if args.out:
-        with open(args.out, "w", encoding="utf-8") as fh:
-            json.dump({"summary": summary, "rows": rows}, fh, indent=1)
-    print(json.dumps(summary))
-    return 0
+    return write_summary(args, summary, rows)
 
 
 if __name__ == "__main__":
