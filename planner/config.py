@@ -524,10 +524,19 @@ class GainLesionConfig(GainLookaheadConfig):
         -1.0,
         ge=-5.0,
         le=5.0,
-        description="This planner's map.prior_mean (the mean of every weight's prior): "
-        "tumor is rare, so its episodes' map starts unexplored tissue below ½ (−1: about "
-        "0.15 at the default lattice) instead of the paper's ½; null: the run's "
-        "map.prior_mean.",
+        description="This planner's map.prior_mean (the mean of every weight's prior) with "
+        "the noiseless sensor: tumor is rare, so its episodes' map starts unexplored tissue "
+        "below ½ (−1: about 0.15 at the default lattice) instead of the paper's ½; null: "
+        "the run's map.prior_mean. A noisy sensor uses noisy_map_prior_mean instead.",
+    )
+    noisy_map_prior_mean: float | None = Field(
+        None,
+        ge=-5.0,
+        le=5.0,
+        description="This planner's map.prior_mean with a noisy sensor (sensor.miss_rate_* or "
+        "false_positive_rate above 0); null: the run's map.prior_mean. Under noise the E-step "
+        "weighs each reading by the map's odds, so a rare-tumor prior lets missed echoes "
+        "erase small lesions.",
     )
     visibility_exponent: float = Field(
         0.0,

@@ -37,7 +37,10 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
   tissue nobody sensed then no longer rates healthy tissue as tumor (the AUPRC it lost
   at its shorter stop, issue 10). The weights above read the map's odds against that
   prior (:attr:`PlanContext.map_prior`, :func:`calibrate`), so unexplored tissue is
-  still worth ρ.
+  still worth ρ. With a noisy sensor ``noisy_map_prior_mean`` (null: the run's, ½)
+  replaces it: the E-step weighs each noisy reading by the map's odds, and against a
+  rare-tumor prior missed echoes erased small lesions (found 79 % against 95 % on
+  ``synthetic-dev``).
 
 - **CT lesions** (with a CT prior and ``prior.lesion_register``, the default then): an
   unsensed point is worth at least its value to the CT's lesions not yet found
@@ -84,11 +87,14 @@ class GainLesion(GainLookahead):
     def __init__(self, config: EpisodeConfig) -> None:
         super().__init__(config)
         self._scarce: tuple[SensingGeometry, NDArray[np.float64]] | None = None
+        self._noisy = config.sensor.noisy
 
     def map_config(self, base: MapConfig) -> MapConfig:
-        """The run's map settings with ``map_prior_mean`` when set (a
+        """The run's map settings with ``map_prior_mean`` when set, or with a noisy
+        sensor ``noisy_map_prior_mean`` (a
         :class:`~anatomap.planner.planning.base.MapPriorPlanner`)."""
-        m = self.settings.map_prior_mean
+        s = self.settings
+        m = s.noisy_map_prior_mean if self._noisy else s.map_prior_mean
         return base if m is None else base.model_copy(update={"prior_mean": m})
 
     def near_evidence(self, ctx: PlanContext) -> NDArray[np.bool_]:

@@ -236,6 +236,24 @@ def test_gain_lesion_brings_its_own_map_prior():
     assert res.reached
 
 
+def test_gain_lesion_map_prior_follows_the_sensor():
+    # With a noisy sensor gain-lesion's map takes noisy_map_prior_mean (default null: the
+    # run's map.prior_mean, the paper's ½), not the noiseless sensor's map_prior_mean.
+    noisy = {"miss_rate_surface": 0.05, "miss_rate_deep": 0.3, "false_positive_rate": 0.02}
+    cfg = tiny_config(sensor=noisy)
+    assert cfg.sensor.noisy and cfg.methods.gain_lesion.map_prior_mean == -1.0
+    world = build_world(tiny_scenario(), cfg)
+    ep = open_episode(world, "gain-lesion", cfg, 0, seed=1)
+    assert ep.map.config.prior_mean == 0.0 and ep.context().map_prior is None
+    set_noisy = cfg.replace(methods={"gain_lesion": {"noisy_map_prior_mean": -0.5}})
+    ep = open_episode(world, "gain-lesion", set_noisy, 0, seed=1)
+    assert ep.map.config.prior_mean == -0.5
+    quiet = tiny_config(methods={"gain_lesion": {"noisy_map_prior_mean": -0.5}})
+    assert not quiet.sensor.noisy
+    ep = open_episode(build_world(tiny_scenario(), quiet), "gain-lesion", quiet, 0, seed=1)
+    assert ep.map.config.prior_mean == -1.0  # noiseless: map_prior_mean
+
+
 def test_a_planner_map_must_keep_the_world_lattice():
     from anatomap.planner.errors import ConfigError
 
