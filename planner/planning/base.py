@@ -225,22 +225,51 @@ def _euclidean_heuristic(world: SensingGeometry, goal: int) -> NDArray[np.float6
     return np.linalg.norm(world.positions_mm - world.positions_mm[goal], axis=1)
 
 
+#: Search radii (mm) :func:`gain_per_distance` tries before the whole graph.
+_SEARCH_LIMITS_MM = (60.0, 120.0, 240.0)
+
+
 def gain_per_distance(
-    world: SensingGeometry, gain: NDArray[np.floating], current: int, offset_mm: float
+    world: SensingGeometry,
+    gain: NDArray[np.floating],
+    current: int,
+    offset_mm: float,
+    *,
+    top: int | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
     """``gain / (shortest surface distance + offset_mm)`` per vertex, and predecessors.
 
     Vertices that are unreachable, have no gain, or are the current one score -1.
+
+    ``top``: the caller uses only the ``top`` best scores (:func:`top_k`) and their
+    predecessors. The shortest-path search then stops at a radius ``L`` once the
+    ``top``-th best score within it beats ``max(gain) / (L + offset_mm)``, the most a
+    vertex beyond it can score (its distance exceeds ``L``); vertices beyond score -1.
+    Distances and predecessors within the radius are the whole search's, so the ``top``
+    best scores, their order and their paths are exactly the whole graph's.
     """
-    dist, pred = csgraph.dijkstra(
-        world.distance_matrix,
-        directed=True,
-        indices=current,
-        return_predecessors=True,
-    )
-    score = np.asarray(gain, dtype=np.float64) / (dist + offset_mm)
-    score[~np.isfinite(dist) | (np.asarray(gain) <= 0)] = -1.0
-    score[current] = -1.0
+    g = np.asarray(gain, dtype=np.float64)
+    limits = _SEARCH_LIMITS_MM if top is not None and top > 0 else ()
+    gmax = float(g.max()) if len(g) else 0.0
+    for limit in (*limits, np.inf):
+        dist, pred = csgraph.dijkstra(
+            world.distance_matrix,
+            directed=True,
+            indices=current,
+            return_predecessors=True,
+            limit=limit,
+        )
+        score = g / (dist + offset_mm)
+        score[~np.isfinite(dist) | (g <= 0)] = -1.0
+        score[current] = -1.0
+        if not np.isfinite(limit):
+            break
+        assert top is not None
+        inside = score[score > 0]
+        if len(inside) >= top and np.partition(inside, len(inside) - top)[
+            len(inside) - top
+        ] > gmax / (limit + offset_mm):
+            break
     return score, pred
 
 

@@ -101,7 +101,9 @@ class GainRate(GoalPlanner):
         per distance, re-scored by their whole path: ``(rate, goal, path, length_mm,
         path_gain_mm3)``, best first."""
         world = ctx.geometry
-        score, pred = gain_per_distance(world, gain, current, self.settings.offset_mm)
+        score, pred = gain_per_distance(
+            world, gain, current, self.settings.offset_mm, top=self.settings.candidates
+        )
         order = top_k(score, self.settings.candidates)
         order = order[score[order] > 0]
         if self.settings.path_cost == "ei":  # the paper's edge cost U = dist + λ U_EI
@@ -174,11 +176,15 @@ class GainLookahead(GainRate):
             seen = cone_union(inc, path[1:])
             w2 = weights.copy()
             w2[seen] = 0.0
-            # Gain of every cone once path₁ is sensed: subtract what path₁ took.
+            # Gain of every cone once path₁ is sensed: subtract what path₁ took (only
+            # its points that still carry weight: the rest would subtract zeros).
+            live = seen[weights[seen] != 0.0]
             gain2 = gain - csc_columns_matvec(
-                csc.indptr, csc.indices, csc.data, seen, weights[seen], world.graph.n
+                csc.indptr, csc.indices, csc.data, live, weights[live], world.graph.n
             )
-            s2, pred2 = gain_per_distance(world, gain2, v, self.settings.offset_mm)
+            s2, pred2 = gain_per_distance(
+                world, gain2, v, self.settings.offset_mm, top=self.settings.second_k
+            )
             order2 = top_k(s2, self.settings.second_k)
             rate = rate1
             for u in order2[s2[order2] > 0].tolist():

@@ -99,3 +99,36 @@ def test_top_k_is_the_stable_argsort_prefix():
             score[rng.random(n) < 0.2] = -1.0
             expected = np.argsort(-score, kind="stable")[:k]
             np.testing.assert_array_equal(top_k(score, k), expected)
+
+
+@pytest.mark.parametrize("limits", [None, (5.0, 10.0, 20.0)])
+def test_gain_per_distance_with_top_keeps_the_whole_search_best(monkeypatch, limits):
+    # With top=k the search stops at a radius once nothing beyond can enter the k best:
+    # those k (and their order, ties included) and their paths are the whole search's.
+    # Small radii make most searches retry, and some fall back to the whole graph.
+    from anatomap.planner.planning import base
+    from anatomap.planner.planning.base import gain_per_distance, top_k, unwind
+
+    if limits is not None:
+        monkeypatch.setattr(base, "_SEARCH_LIMITS_MM", limits)
+
+    world = build_world(tiny_scenario(layout=1), tiny_config()).geometry
+    n = world.graph.n
+    rng = np.random.default_rng(5)
+    far = np.argsort(np.linalg.norm(world.positions_mm - world.positions_mm[0], axis=1))
+    cases = [rng.integers(0, 4, size=n).astype(np.float64) for _ in range(6)]
+    cases.append(np.where(np.isin(np.arange(n), far[-5:]), 1.0, 0.0))  # only far gain
+    cases.append(np.zeros(n))  # none at all
+    for gain in cases:
+        for current in (0, int(far[len(far) // 2]), int(far[-1])):
+            for k in (1, 8, 24):
+                full, pred_full = gain_per_distance(world, gain, current, 10.0)
+                fast, pred_fast = gain_per_distance(world, gain, current, 10.0, top=k)
+                best = top_k(full, k)
+                best = best[full[best] > 0]
+                got = top_k(fast, k)
+                got = got[fast[got] > 0]
+                np.testing.assert_array_equal(got, best)
+                np.testing.assert_array_equal(fast[got], full[best])
+                for v in got.tolist():
+                    assert unwind(pred_fast, current, v) == unwind(pred_full, current, v)
