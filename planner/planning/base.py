@@ -249,8 +249,9 @@ def gain_per_distance(
     best scores, their order and their paths are exactly the whole graph's.
     """
     g = np.asarray(gain, dtype=np.float64)
-    limits = _SEARCH_LIMITS_MM if top is not None and top > 0 else ()
     gmax = float(g.max()) if len(g) else 0.0
+    # No gain anywhere: every score is -1 at any radius, so one search does.
+    limits = _SEARCH_LIMITS_MM if top is not None and top > 0 and gmax > 0 else ()
     for limit in (*limits, np.inf):
         dist, pred = csgraph.dijkstra(
             world.distance_matrix,
@@ -265,10 +266,8 @@ def gain_per_distance(
         if not np.isfinite(limit):
             break
         assert top is not None
-        inside = score[score > 0]
-        if len(inside) >= top and np.partition(inside, len(inside) - top)[
-            len(inside) - top
-        ] > gmax / (limit + offset_mm):
+        best = top_k(score, top)  # fewer than top with gain: the last one scores -1
+        if len(best) == top and score[best[-1]] > gmax / (limit + offset_mm):
             break
     return score, pred
 
