@@ -538,6 +538,26 @@ class GainLesionConfig(GainLookaheadConfig):
         "weighs each reading by the map's odds, so a rare-tumor prior lets missed echoes "
         "erase small lesions.",
     )
+    found_lesion_diameter_mm: float | None = Field(
+        None,
+        gt=0.0,
+        le=100.0,
+        description="Value the unsensed rest of each found lesion (its tumor readings, "
+        "linked as 26-neighbours on the lattice) as the rest of a lesion of this diameter: "
+        "the weights of the points within evidence_radius_mm of its readings × min("
+        "found_lesion_max_scale, V_ref / V_read), V_read the readings' count × lattice "
+        "volume (the detection measure counts lesions alike, not by volume, as "
+        "prior.lesion_reference_diameter_mm does for the CT's lesions); null (the "
+        "default): by volume. 20 was chosen on phantoms-dev with the CT prior and did not "
+        "carry over to the held-out phantom suites (docs/results/sensing, stop 25).",
+    )
+    found_lesion_max_scale: float = Field(
+        100.0,
+        ge=1.0,
+        le=1000.0,
+        description="Cap of that factor: a lesion read at one lattice point counts at most "
+        "this many times its volume.",
+    )
     visibility_exponent: float = Field(
         0.0,
         ge=0.0,

@@ -46,6 +46,23 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
   unsensed point is worth at least its value to the CT's lesions not yet found
   (:attr:`PlanContext.ct_lesion_value`, see
   :mod:`anatomap.planner.mapping.ct_lesions`).
+- **Found lesions counted alike** (``found_lesion_diameter_mm``; off by default). The
+  detection measure gives every tumor the same number of points, whatever its size, so
+  the unsensed rest of a 6 mm lesion is worth as much to it as the rest of a 30 mm one,
+  and weighting tissue by volume leaves a small lesion's last points for the end of the
+  trial (issue 11: with the CT, a 5.5 mm lesion on ``phantoms-dev`` lits-11 whose 137
+  unsensed points are seen from a median of 5 poses). When set, the tumor readings are
+  grouped into lesions (26-neighbours on the lattice) and the points near each lesion's
+  readings (the evidence above) are weighted by ``min(found_lesion_max_scale, V_ref /
+  V_read)``: ``V_ref`` the volume of a ball of that diameter, ``V_read`` the lesion's
+  readings × the lattice volume. With the CT prior and 20 mm, on ``phantoms-dev``: 0.90×
+  [0.80, 0.98] as long (52 wins, 36 losses); a cap of 10 or 30 and a 30 mm reference
+  were worse, and so was narrowing the weighted rest to 4 or 5.7 mm. On the held-out
+  suites it did not carry over to the phantoms (``phantoms`` 1.15× [1.02, 1.33],
+  ``phantoms-large`` 1.03× [0.96, 1.12]) though it did to ``synthetic-large`` (0.91×
+  [0.88, 0.94]), so it is not the default. Without a prior it was neutral (1.01× on
+  ``phantoms-dev``, 1.02× on ``synthetic-dev``) and with the noisy sensor 1.45× longer
+  (cap 30 for both; single false echoes count as whole lesions).
 
 Two further weights were measured and are off by default: ``visibility_exponent``
 (tissue that few cones see counts more) and ``map_positive_probability`` (unsensed
@@ -57,8 +74,13 @@ then sweeps).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
+from scipy import sparse
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
 
 from anatomap.planner.config import EpisodeConfig, GainLesionConfig, MapConfig
 from anatomap.planner.mapping.information import calibrate
@@ -88,6 +110,7 @@ class GainLesion(GainLookahead):
         super().__init__(config)
         self._scarce: tuple[SensingGeometry, NDArray[np.float64]] | None = None
         self._noisy = config.sensor.noisy
+        self._count_lesions = self.settings.found_lesion_diameter_mm is not None
 
     def map_config(self, base: MapConfig) -> MapConfig:
         """The run's map settings with ``map_prior_mean`` when set, or with a noisy
@@ -121,12 +144,39 @@ class GainLesion(GainLookahead):
             mu = np.maximum(mu, ctx.ct_lesion_value)
         near = self.near_evidence(ctx)
         mu[near] = np.maximum(mu[near], s.evidence_probability)
+        if self._count_lesions:
+            rest = near & ~ctx.observed
+            if rest.any():
+                mu[rest] *= self.found_lesion_scale(ctx, rest)
         if s.visibility_exponent > 0:
             mu *= self._scarcity(ctx.geometry)
         w = np.where(ctx.observed, 0.0, mu * vq)
         if s.hideable:  # as gain-lookahead's option: only tissue that can hide a tumor
             return hideable_weights(ctx, w, s.evidence, s.base_rate)
         return w
+
+    def found_lesion_scale(self, ctx: PlanContext, rest: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """Per point of ``rest`` (unsensed points near tumor readings): the factor that
+        values the rest of the found lesion whose reading is nearest as the rest of one of
+        ``found_lesion_diameter_mm``, ``min(found_lesion_max_scale, V_ref / V_read)``
+        (see the module docstring)."""
+        s = self.settings
+        d = s.found_lesion_diameter_mm
+        if ctx.positive is None or d is None:
+            return np.ones(int(rest.sum()))
+        ids = np.flatnonzero(ctx.positive)
+        points = ctx.geometry.query_points_mm
+        spacing = ctx.geometry.lattice.spacing_mm
+        tree = cKDTree(points[ids])
+        # 26-neighbours on the lattice: up to √3 spacings apart (1.8 spacings < 2).
+        pairs = tree.query_pairs(1.8 * spacing, output_type="ndarray")
+        n = len(ids)
+        links = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        _, lesion = csgraph.connected_components(links, directed=False)
+        v_read = np.bincount(lesion).astype(np.float64) * spacing**3
+        scale = np.clip(math.pi / 6.0 * d**3 / v_read, 1.0, s.found_lesion_max_scale)
+        _, nearest = tree.query(points[rest])
+        return np.asarray(scale[lesion[nearest]], dtype=np.float64)
 
     def _scarcity(self, geometry: SensingGeometry) -> NDArray[np.float64]:
         """(median cone count / cone count)^a per lattice point (cached per geometry)."""

@@ -262,3 +262,56 @@ def test_a_planner_map_must_keep_the_world_lattice():
     with pytest.raises(ConfigError, match="lattice and kernel"):
         world.new_map(cfg.map.model_copy(update={"hinges": (8, 8, 6)}))
     assert world.new_map(cfg.map.model_copy(update={"prior_mean": -1.0})).mean[0] == -1.0
+
+
+def test_found_lesions_can_count_alike():
+    # Issue 11 (off by default): methods.gain_lesion.found_lesion_diameter_mm values the
+    # rest of a found lesion as the rest of one of that diameter (the detection measure
+    # counts lesions alike): its evidence weights × min(cap, V_ref / V_read), V_read =
+    # its readings × lattice volume.
+    base = tiny_config(methods={"gain_lesion": {"floor": "off"}})
+    assert base.methods.gain_lesion.found_lesion_diameter_mm is None
+    on = tiny_config(methods={"gain_lesion": {"floor": "off", "found_lesion_diameter_mm": 20}})
+    world = World(tiny_scenario(), base)
+    pts = world.query_points_mm
+    q = len(pts)
+    sp = base.map.lattice_mm
+    # Two lesions far apart: A read at one lattice point, B at the 7 of a lattice cross.
+    a = int(np.argmin(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))
+    d_a = np.linalg.norm(pts - pts[a], axis=1)
+    b = int(np.argmax(d_a))
+    d_b = np.linalg.norm(pts - pts[b], axis=1)
+    positive = (d_a < 0.1) | (d_b < sp + 0.1)
+    n_b = int((d_b < sp + 0.1).sum())
+    assert positive[a] and 2 <= n_b <= 7 and d_a[b] > 40.0
+    observed = positive.copy()
+    occ = np.full(q, 0.02)
+
+    def weights(cfg):
+        ctx = _ctx(world, cfg, observed=observed, positive=positive, occ=occ)
+        return GainLesion(cfg).weights(ctx)
+
+    w_on, w_vol = weights(on), weights(base)
+    s = on.methods.gain_lesion
+    v_ref = np.pi / 6.0 * 20.0**3
+    scale_a = min(s.found_lesion_max_scale, v_ref / sp**3)  # 65.4 (the cap is 100)
+    scale_b = min(s.found_lesion_max_scale, v_ref / (n_b * sp**3))
+    assert scale_a == pytest.approx(v_ref / sp**3) and 1.0 < scale_b < scale_a
+    rest = dilate_points(world.geometry, positive, s.evidence_radius_mm) & ~observed
+    rest_a = rest & (d_a < d_b)
+    rest_b = rest & ~rest_a
+    assert rest_a.any() and rest_b.any()
+    np.testing.assert_allclose(w_on[rest_a], scale_a * w_vol[rest_a])
+    np.testing.assert_allclose(w_on[rest_b], scale_b * w_vol[rest_b])
+    np.testing.assert_array_equal(w_on[~rest], w_vol[~rest])
+    # The cap binds a lesion read at one point.
+    capped = tiny_config(
+        methods={
+            "gain_lesion": {
+                "floor": "off",
+                "found_lesion_diameter_mm": 20,
+                "found_lesion_max_scale": 10,
+            }
+        }
+    )
+    np.testing.assert_allclose(weights(capped)[rest_a], 10.0 * w_vol[rest_a])
