@@ -50,8 +50,8 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
   detection measure gives every tumor the same number of points, whatever its size, so
   the unsensed rest of a 6 mm lesion is worth as much to it as the rest of a 30 mm one,
   and weighting tissue by volume leaves a small lesion's last points for the end of the
-  trial (issue 11: with the CT, a 5.5 mm lesion on ``phantoms-dev`` lits-11 whose 137
-  unsensed points are seen from a median of 5 poses). When set, the tumor readings are
+  trial (issue 11: with a CT at σ = 0, a 5.5 mm lesion on ``phantoms-dev`` lits-11 kept
+  137 unsensed points, seen from a median of 5 poses). When set, the tumor readings are
   grouped into lesions (26-neighbours on the lattice) and the points near each lesion's
   readings (the evidence above) are weighted by ``min(found_lesion_max_scale, V_ref /
   V_read)``: ``V_ref`` the volume of a ball of that diameter, ``V_read`` the lesion's

@@ -1,0 +1,124 @@
+"""What the sensor's lattice can tell a planner (issue 11, stop 25): a lattice oracle.
+
+The sensor reads the 4 mm query lattice (``map.lattice_mm``): a planner learns a tumor's
+extent only at lattice points. The detection measure counts the scenario's tumor
+points, 500 per lesion and between the lattice points. This script runs, per trial,
+the oracle (a greedy cover of the undetected tumor *points*) beside a *lattice oracle*:
+the same greedy rule (``newly covered / (distance + c)``, ``methods.oracle.offset_mm``)
+over the lattice points whose truth label is tumor and that no cone has seen yet. It
+knows every lattice label, which is more than any map-based planner can learn from the
+sensor, so where it stops short of the detection target (every tumor lattice point
+sensed, 95 % of the tumor points not) the lattice alone cannot lead a planner to the
+target; only tissue it has no reason to visit can::
+
+    python benchmarks/lattice_oracle.py --store STORE [--seed 11] [--starts 3]
+
+``STORE`` is a scenario store (``anatomap evaluate --suite phantoms-dev`` writes one);
+``--seed`` is the suite's seed, which sets the trials' starts as ``anatomap evaluate``
+draws them. Prints a line per trial, then a JSON summary as the last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from anatomap.planner.config import EpisodeConfig
+from anatomap.planner.episode.loop import Episode, open_episode
+from anatomap.planner.evaluation.sweep import StoredSource, trial_start
+from anatomap.planner.planning.base import PlanContext, gain_per_distance, unwind
+from anatomap.planner.planning.oracle import Oracle
+from anatomap.planner.scenario.store import MANIFEST
+from anatomap.planner.sensing.world import World, build_world
+
+
+class LatticeOracle(Oracle):
+    """The oracle's greedy rule over the unseen tumor lattice points (truth labels)."""
+
+    name = "lattice-oracle"
+
+    def __init__(self, config: EpisodeConfig, labels: NDArray[np.bool_]) -> None:
+        super().__init__(config)
+        self._labels = labels
+
+    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
+        left = self._labels & ~ctx.observed
+        if not left.any():
+            return [current], current  # every tumor lattice point seen: nothing to go for
+        gain = np.asarray(ctx.geometry.incidence[:, left].sum(axis=1)).ravel()
+        score, pred = gain_per_distance(ctx.geometry, gain, current, self.settings.offset_mm)
+        goal = int(np.argmax(score))
+        if score[goal] <= 0:
+            return [current], current
+        return unwind(pred, current, goal), goal
+
+
+def _run(ep: Episode) -> tuple[bool, float, float]:
+    while not ep.done:
+        if ep.plan() is None:
+            break
+        ep.advance()
+    res = ep.result(method="lattice-oracle", seed=0)
+    return bool(res.reached), float(res.arc_length_mm), float(res.detection_fraction)
+
+
+def _lattice_episode(world: World, config: EpisodeConfig, start: int) -> Episode:
+    ep = Episode(world, config, LatticeOracle(config, world.query_labels), start)
+    ep.sense_start()  # the constructor hands the planner its truth (uses_truth)
+    return ep
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", required=True, help="scenario store (one directory per scenario)")
+    ap.add_argument("--seed", type=int, default=11, help="the suite's seed (trial starts)")
+    ap.add_argument("--starts", type=int, default=3)
+    args = ap.parse_args()
+    dirs = sorted(p for p in Path(args.store).iterdir() if (p / MANIFEST).is_file())
+    if not dirs:
+        print(f"--store {args.store}: no scenario directories", file=sys.stderr)
+        return 2
+    cfg = EpisodeConfig()
+    t0 = time.perf_counter()
+    rows = []
+    for d in dirs:
+        scn = StoredSource(str(d)).load()
+        world = build_world(scn, cfg)
+        for j in range(args.starts):
+            seed, start = trial_start(scn, args.seed, j)
+            o_reached, o_arc, _ = _run(open_episode(world, "oracle", cfg, start, seed))
+            l_reached, l_arc, l_det = _run(_lattice_episode(world, cfg, start))
+            rows.append((scn.id, j, o_reached, o_arc, l_reached, l_arc, l_det))
+            print(
+                f"{scn.id} start {j}: oracle {o_arc / 10:.1f} cm"
+                f" ({'reached' if o_reached else 'not reached'}), lattice oracle"
+                f" {l_arc / 10:.1f} cm ({'reached' if l_reached else 'NOT reached'},"
+                f" {100 * l_det:.1f} % of the tumor points)",
+                flush=True,
+            )
+    both = [r for r in rows if r[2] and r[4]]
+    summary = {
+        "trials": len(rows),
+        "lattice_oracle_unreached": sum(1 for r in rows if not r[4]),
+        "oracle_unreached": sum(1 for r in rows if not r[2]),
+        "lattice_oracle_detection_where_unreached": sorted(
+            round(r[6], 3) for r in rows if not r[4]
+        ),
+        "ratio_where_both_reached": (
+            sum(r[5] for r in both) / sum(r[3] for r in both) if both else None
+        ),
+        "pairs_both_reached": len(both),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
