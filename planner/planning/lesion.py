@@ -56,8 +56,8 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
   readings (the evidence above) are weighted by ``min(found_lesion_max_scale, V_ref /
   V_read)``: ``V_ref`` the volume of a ball of that diameter, ``V_read`` the lesion's
   readings × the lattice volume. With the CT prior and 20 mm, on ``phantoms-dev``: 0.90×
-  [0.80, 0.98] as long (52 wins, 36 losses); a cap of 10 or 30 and a 30 mm reference
-  were worse, and so was narrowing the weighted rest to 4 or 5.7 mm. On the held-out
+  [0.80, 0.98] as long (52 wins, 36 losses); a cap of 30 was no better, a cap of 10, a
+  30 mm reference and narrowing the weighted rest to 4 or 5.7 mm were worse. On the held-out
   suites it did not carry over to the phantoms (``phantoms`` 1.15× [1.02, 1.33],
   ``phantoms-large`` 1.03× [0.96, 1.12]) though it did to ``synthetic-large`` (0.91×
   [0.88, 0.94]), so it is not the default. Without a prior it was neutral (1.01× on
