@@ -50,19 +50,20 @@ map's value of unsensed tissue corrected in two ways, from the sensor's own reco
   detection measure gives every tumor the same number of points, whatever its size, so
   the unsensed rest of a 6 mm lesion is worth as much to it as the rest of a 30 mm one,
   and weighting tissue by volume leaves a small lesion's last points for the end of the
-  trial (issue 11: with a CT at σ = 0, a 5.5 mm lesion on ``phantoms-dev`` lits-11 kept
-  137 unsensed points, seen from a median of 5 poses). When set, the tumor readings are
-  grouped into lesions (26-neighbours on the lattice) and the points near each lesion's
-  readings (the evidence above) are weighted by ``min(found_lesion_max_scale, V_ref /
-  V_read)``: ``V_ref`` the volume of a ball of that diameter, ``V_read`` the lesion's
-  readings × the lattice volume. With the CT prior and 20 mm, on ``phantoms-dev``: 0.90×
-  [0.80, 0.98] as long (52 wins, 36 losses); a cap of 30 was no better, a cap of 10, a
-  30 mm reference and narrowing the weighted rest to 4 or 5.7 mm were worse. On the held-out
-  suites it did not carry over to the phantoms (``phantoms`` 1.15× [1.02, 1.33],
-  ``phantoms-large`` 1.03× [0.96, 1.12]) though it did to ``synthetic-large`` (0.91×
-  [0.88, 0.94]), so it is not the default. Without a prior it was neutral (1.01× on
-  ``phantoms-dev``, 1.02× on ``synthetic-dev``) and with the noisy sensor 1.45× longer
-  (cap 30 for both; single false echoes count as whole lesions).
+  trial (issue 11: in a prototype's run with a CT at σ = 0, a 5.5 mm lesion on
+  ``phantoms-dev`` lits-11 kept 137 unsensed points, seen from a median of 5 poses).
+  When set, the tumor readings are grouped into lesions (26-neighbours on the lattice)
+  and the points near each lesion's readings (the evidence above) are weighted by
+  ``min(found_lesion_max_scale, V_ref / V_read)``: ``V_ref`` the volume of a ball of
+  that diameter, ``V_read`` the lesion's readings × the lattice volume. With the CT
+  prior and 20 mm, on ``phantoms-dev``: 0.90× [0.80, 0.98] as long (52 wins, 36 losses);
+  a cap of 30 was no better, a cap of 10, a 30 mm reference and narrowing the weighted
+  rest to 4 or 5.7 mm were worse. On the held-out suites it did not carry over to the
+  phantoms (``phantoms`` 1.15× [1.02, 1.33], ``phantoms-large`` 1.03× [0.96, 1.12])
+  though it did to ``synthetic-large`` (0.91× [0.88, 0.94]), so it is not the default.
+  Without a prior it was neutral (1.01× on ``phantoms-dev``, 1.02× on ``synthetic-dev``)
+  and with the noisy sensor 1.45× longer (cap 30 for both; single false echoes count as
+  whole lesions).
 
 Two further weights were measured and are off by default: ``visibility_exponent``
 (tissue that few cones see counts more) and ``map_positive_probability`` (unsensed
