@@ -32,14 +32,15 @@ from numpy.typing import NDArray
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.episode.loop import Episode, open_episode
 from anatomap.planner.evaluation.sweep import StoredSource, trial_start
-from anatomap.planner.planning.base import PlanContext, gain_per_distance, unwind
+from anatomap.planner.planning.base import PlanContext
 from anatomap.planner.planning.oracle import Oracle
 from anatomap.planner.scenario.store import MANIFEST
 from anatomap.planner.sensing.world import World, build_world
 
 
 class LatticeOracle(Oracle):
-    """The oracle's greedy rule over the unseen tumor lattice points (truth labels)."""
+    """The oracle's greedy rule (its ``next_path``) over the unseen tumor lattice points
+    (truth labels) instead of the undetected tumor points."""
 
     name = "lattice-oracle"
 
@@ -47,16 +48,11 @@ class LatticeOracle(Oracle):
         super().__init__(config)
         self._labels = labels
 
-    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
+    def gain(self, ctx: PlanContext) -> NDArray[np.float64] | None:
         left = self._labels & ~ctx.observed
         if not left.any():
-            return [current], current  # every tumor lattice point seen: nothing to go for
-        gain = np.asarray(ctx.geometry.incidence[:, left].sum(axis=1)).ravel()
-        score, pred = gain_per_distance(ctx.geometry, gain, current, self.settings.offset_mm)
-        goal = int(np.argmax(score))
-        if score[goal] <= 0:
-            return [current], current
-        return unwind(pred, current, goal), goal
+            return None  # every tumor lattice point seen: nothing to go for
+        return np.asarray(ctx.geometry.incidence[:, left].sum(axis=1)).ravel()
 
 
 def _run(ep: Episode) -> tuple[bool, float, float]:

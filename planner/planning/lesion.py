@@ -79,8 +79,7 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import sparse
-from scipy.sparse import csgraph
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from anatomap.planner.config import EpisodeConfig, GainLesionConfig, MapConfig
@@ -111,7 +110,6 @@ class GainLesion(GainLookahead):
         super().__init__(config)
         self._scarce: tuple[SensingGeometry, NDArray[np.float64]] | None = None
         self._noisy = config.sensor.noisy
-        self._count_lesions = self.settings.found_lesion_diameter_mm is not None
 
     def map_config(self, base: MapConfig) -> MapConfig:
         """The run's map settings with ``map_prior_mean`` when set, or with a noisy
@@ -145,10 +143,10 @@ class GainLesion(GainLookahead):
             mu = np.maximum(mu, ctx.ct_lesion_value)
         near = self.near_evidence(ctx)
         mu[near] = np.maximum(mu[near], s.evidence_probability)
-        if self._count_lesions:
+        if s.found_lesion_diameter_mm is not None:
             rest = near & ~ctx.observed
             if rest.any():
-                mu[rest] *= self.found_lesion_scale(ctx, rest)
+                mu[rest] *= self.found_lesion_scale(ctx, rest, s.found_lesion_diameter_mm)
         if s.visibility_exponent > 0:
             mu *= self._scarcity(ctx.geometry)
         w = np.where(ctx.observed, 0.0, mu * vq)
@@ -156,28 +154,27 @@ class GainLesion(GainLookahead):
             return hideable_weights(ctx, w, s.evidence, s.base_rate)
         return w
 
-    def found_lesion_scale(self, ctx: PlanContext, rest: NDArray[np.bool_]) -> NDArray[np.float64]:
-        """Per point of ``rest`` (unsensed points near tumor readings): the factor that
-        values the rest of the found lesion whose reading is nearest as the rest of one of
-        ``found_lesion_diameter_mm``, ``min(found_lesion_max_scale, V_ref / V_read)``
-        (see the module docstring)."""
-        s = self.settings
-        d = s.found_lesion_diameter_mm
-        if ctx.positive is None or d is None:
-            return np.ones(int(rest.sum()))
+    def found_lesion_scale(
+        self, ctx: PlanContext, rest: NDArray[np.bool_], diameter_mm: float
+    ) -> NDArray[np.float64]:
+        """Per point of ``rest`` (unsensed points near tumor readings, so ``ctx.positive``
+        has some): the factor that values the rest of the found lesion whose reading is
+        nearest as the rest of one of ``diameter_mm``, ``min(found_lesion_max_scale, V_ref
+        / V_read)`` (see the module docstring). The lesions are the readings' connected
+        components on the lattice grid (26-neighbours)."""
+        assert ctx.positive is not None
+        lattice = ctx.geometry.lattice
+        label = lattice.filter_points(
+            ctx.positive, lambda grid: ndimage.label(grid, structure=np.ones((3, 3, 3)))[0]
+        )
         ids = np.flatnonzero(ctx.positive)
+        v_read = np.bincount(label[ids])[1:].astype(np.float64) * lattice.spacing_mm**3
+        scale = np.clip(
+            math.pi / 6.0 * diameter_mm**3 / v_read, 1.0, self.settings.found_lesion_max_scale
+        )
         points = ctx.geometry.query_points_mm
-        spacing = ctx.geometry.lattice.spacing_mm
-        tree = cKDTree(points[ids])
-        # 26-neighbours on the lattice: up to √3 spacings apart (1.8 spacings < 2).
-        pairs = tree.query_pairs(1.8 * spacing, output_type="ndarray")
-        n = len(ids)
-        links = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-        _, lesion = csgraph.connected_components(links, directed=False)
-        v_read = np.bincount(lesion).astype(np.float64) * spacing**3
-        scale = np.clip(math.pi / 6.0 * d**3 / v_read, 1.0, s.found_lesion_max_scale)
-        _, nearest = tree.query(points[rest])
-        return np.asarray(scale[lesion[nearest]], dtype=np.float64)
+        _, nearest = cKDTree(points[ids]).query(points[rest])
+        return np.asarray(scale[label[ids[nearest]] - 1], dtype=np.float64)
 
     def _scarcity(self, geometry: SensingGeometry) -> NDArray[np.float64]:
         """(median cone count / cone count)^a per lattice point (cached per geometry)."""

@@ -10,6 +10,7 @@ planner's.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.planning.base import (
@@ -45,14 +46,21 @@ class Oracle(GoalPlanner):
         """Receive the episode's ground truth (called once, before the first plan)."""
         self._truth = truth
 
-    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
+    def gain(self, ctx: PlanContext) -> NDArray[np.float64] | None:
+        """(N,) the undetected reachable tumor points in each vertex's cone; None when
+        none is left."""
         truth = self._truth
         if truth is None:
             raise RuntimeError("the oracle needs the ground truth: call bind_truth first")
         undetected = truth.tumor_reachable & ~truth.detected
         if not undetected.any():
+            return None
+        return np.asarray(truth.tumor_incidence[:, undetected].sum(axis=1)).ravel()
+
+    def next_path(self, ctx: PlanContext, current: int) -> tuple[list[int], int]:
+        gain = self.gain(ctx)
+        if gain is None:
             return [current], current
-        gain = np.asarray(truth.tumor_incidence[:, undetected].sum(axis=1)).ravel()
         score, pred = gain_per_distance(ctx.geometry, gain, current, self.settings.offset_mm)
         goal = int(np.argmax(score))
         if score[goal] <= 0:
