@@ -12,6 +12,7 @@ sensed, 95 % of the tumor points not) the lattice alone cannot lead a planner to
 target; only tissue it has no reason to visit can::
 
     python benchmarks/lattice_oracle.py --store STORE [--seed 11] [--starts 3]
+        [--cell-labels any]
 
 ``STORE`` is a scenario store (``anatomap evaluate --suite phantoms-dev`` writes one);
 ``--seed`` is the suite's seed, which sets the trials' starts as ``anatomap evaluate``
@@ -75,12 +76,18 @@ def main() -> int:
     ap.add_argument("--store", required=True, help="scenario store (one directory per scenario)")
     ap.add_argument("--seed", type=int, default=11, help="the suite's seed (trial starts)")
     ap.add_argument("--starts", type=int, default=3)
+    ap.add_argument(
+        "--cell-labels",
+        choices=["centre", "any"],
+        default="centre",
+        help="sensor.cell_labels: what a lattice point reads (any: tumor in its cell)",
+    )
     args = ap.parse_args()
     dirs = sorted(p for p in Path(args.store).iterdir() if (p / MANIFEST).is_file())
     if not dirs:
         print(f"--store {args.store}: no scenario directories", file=sys.stderr)
         return 2
-    cfg = EpisodeConfig()
+    cfg = EpisodeConfig().replace(sensor={"cell_labels": args.cell_labels})
     t0 = time.perf_counter()
     rows = []
     for d in dirs:

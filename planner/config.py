@@ -155,6 +155,14 @@ class SensorConfig(_Section):
         "detected with probability (1 − miss(depth)) · (1 − lateral_falloff · r²).",
     )
 
+    cell_labels: Literal["centre", "any"] = Field(
+        "centre",
+        description="What a lattice point reads: centre: the tissue at the point itself; "
+        "any: tumor when any tumor tissue lies in its cell (the cube of side map.lattice_mm "
+        "around it), as a sensor of the lattice's resolution images a lesion smaller than "
+        "a cell (partial volume) instead of missing it between points.",
+    )
+
     @property
     def noisy(self) -> bool:
         """Whether readings are drawn (any rate or the falloff non-zero)."""

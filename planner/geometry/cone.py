@@ -171,6 +171,16 @@ class LatticeIndex:
         self._offsets[radius_mm] = out
         return out
 
+    def cell_ids(self, points_mm: NDArray[np.floating]) -> NDArray[np.int64]:
+        """Ids of the lattice points whose cells (the cube of side ``spacing_mm`` centred on
+        each) hold the given points, one per distinct cell; cells without a point and
+        points off the lattice are left out."""
+        ijk = np.rint((np.asarray(points_mm, dtype=np.float64) - self.origin_mm) / self.spacing_mm)
+        ijk = ijk.astype(np.int64)
+        on = np.all((ijk >= 0) & (ijk < np.array(self.ids.shape)), axis=1)
+        ids = self.ids[tuple(ijk[on].T)]
+        return np.unique(ids[ids >= 0])
+
     def filter_points(
         self,
         values: NDArray[Any],

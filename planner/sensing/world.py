@@ -245,6 +245,9 @@ class World:
             scenario.truth.lookup(self.query_points_mm) == LABEL_TUMOR
         )
         tp = scenario.tumor_points_mm
+        if config.sensor.cell_labels == "any" and len(tp):
+            # Partial volume: a point reads tumor when any tumor point lies in its cell.
+            self.query_labels[self.lattice.cell_ids(tp)] = True
         self.tumor_points_mm = tp
         if len(tp):
             tinc = cone.incidence(ws.positions_mm, ws.normals, tp).tocsr()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -12,7 +13,7 @@ from anatomap.planner.episode.loop import open_episode, run_episode
 from anatomap.planner.errors import ConfigError
 from anatomap.planner.evaluation.lesions import lesion_summary, wilson_interval
 from anatomap.planner.mapping.acquisition import expected_improvement, vertex_values
-from anatomap.planner.scenario import LABEL_TUMOR
+from anatomap.planner.scenario import LABEL_TUMOR, Tumor
 from anatomap.planner.sensing.prior import ct_prior, displacement_field, soft_labels
 from anatomap.planner.sensing.world import SensingResult, build_world, reading_likelihood
 from anatomap.planner.testing import tiny_config, tiny_scenario
@@ -54,6 +55,39 @@ def test_posterior_labels_combine_odds() -> None:
     np.testing.assert_allclose(q, p * r / (p * r + (1 - p) * (1 - r)))
     np.testing.assert_array_equal(ep.posterior_labels(ids, np.array([0.0, 1.0])), [0.0, 1.0])
     assert pytest.approx(0.05 / 0.65) == 0.2 * 0.25 / (0.2 * 0.25 + 0.8 * 0.75)
+
+
+def test_cell_labels_read_a_lesion_between_lattice_points() -> None:
+    """A 2 mm lesion centred on a corner of the 4 mm lattice holds no lattice point: the
+    centre sensor reads none of it; with ``cell_labels = any`` exactly the 8 points whose
+    cells meet at that corner read tumor, and the scenario's own tumors stay tumor."""
+    scn = tiny_scenario()
+    centre = build_world(scn, tiny_config())
+    lat = centre.lattice
+    # A lattice point whose 7 neighbours towards +x, +y, +z are query points too.
+    grid = lat.ids
+    corner = next(
+        (i, j, k)
+        for i, j, k in np.argwhere(grid[:-1, :-1, :-1] >= 0)
+        if (grid[i : i + 2, j : j + 2, k : k + 2] >= 0).all()
+    )
+    block = grid[corner[0] : corner[0] + 2, corner[1] : corner[1] + 2, corner[2] : corner[2] + 2]
+    at = lat.origin_mm + (np.array(corner) + 0.5) * lat.spacing_mm
+    offsets = np.array(list(itertools.product((-0.8, 0.8), repeat=3)))
+    lesion = Tumor(points_mm=at + offsets, volume_mm3=4.0)
+    small = dataclasses.replace(scn, id="tiny-corner", tumors=(*scn.tumors, lesion))
+    w_centre = build_world(small, tiny_config())
+    w_any = build_world(small, tiny_config(sensor={"cell_labels": "any"}))
+    assert not w_centre.query_labels[block.ravel()].any()
+    assert w_any.query_labels[block.ravel()].all()
+    extra = np.flatnonzero(w_any.query_labels & ~w_centre.query_labels)
+    assert set(block.ravel()) <= set(extra.tolist())
+    # Every other new tumor reading has a point of the scenario's tumors in its cell.
+    for q in set(extra.tolist()) - set(block.ravel()):
+        d = np.abs(scn.tumor_points_mm - w_any.query_points_mm[q]).max(axis=1)
+        assert d.min() <= lat.spacing_mm / 2 + 1e-9
+    assert (w_any.query_labels >= w_centre.query_labels).all()
+    np.testing.assert_array_equal(lat.cell_ids(at + offsets), np.sort(block.ravel()))
 
 
 # ---------------------------------------------------------------- noisy readings
