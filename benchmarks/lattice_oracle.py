@@ -9,7 +9,9 @@ over the lattice points whose truth label is tumor and that no cone has seen yet
 knows every lattice label, which is more than any map-based planner can learn from the
 sensor, so where it stops short of the detection target (every tumor lattice point
 sensed, 95 % of the tumor points not) the lattice alone cannot lead a planner to the
-target; only tissue it has no reason to visit can::
+target; only tissue it has no reason to visit can. ``--cell-labels any`` runs it with
+the partial-volume sensor (``sensor.cell_labels``, stop 26), which labels a point tumor
+when tumor lies anywhere in its cell::
 
     python benchmarks/lattice_oracle.py --store STORE [--seed 11] [--starts 3]
         [--cell-labels any]

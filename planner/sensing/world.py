@@ -5,7 +5,8 @@ episode on it. It holds
 
 - the **query lattice**: points on a regular ``lattice_mm`` grid inside the organ and
   within the sensor's reach. The sensor observes these points (a cone samples the
-  lattice points it contains, labelled from the ground truth), and EI is evaluated on
+  lattice points it contains, labelled from the ground truth at the point, or with
+  ``sensor.cell_labels = "any"`` tumor when tumor lies in its cell), and EI is evaluated on
   them. A fixed world lattice (not a pose-attached template) lets the episode know which
   tissue has been seen; whether a re-seen point is fed to the map again is
   ``map.evidence`` (see :mod:`anatomap.planner.episode.loop`).
