@@ -19,8 +19,11 @@ two things:
   since a touch finds the lesion.
 
 A dropped lesion is found, and joins the known lesions, once a lattice point inside it
-has been observed or any of its points has been sensed (a touch). Where the CT shows every lesion
-the searcher is the oracle, so only the trials with a dropped lesion are run::
+has been observed or any of its points has been sensed. The candidate ball is generous
+(the largest radius), so a touch may rule out the true centre without sensing a point;
+when every candidate is ruled out, the lesion joins the known ones all the same. Where
+the CT shows every lesion the searcher is the oracle, so only the trials with a dropped
+lesion are run::
 
     python benchmarks/informed_search.py --store STORE [--seed 11] [--starts 10]
         [--depth range]
