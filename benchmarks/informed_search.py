@@ -39,18 +39,15 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from _trials import add_trial_args, stored_trials
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.episode.loop import Episode, open_episode
-from anatomap.planner.evaluation.sweep import StoredSource, trial_start
 from anatomap.planner.planning.base import PlanContext
 from anatomap.planner.planning.oracle import Oracle
-from anatomap.planner.scenario.store import MANIFEST
 from anatomap.planner.sensing.prior import ct_prior, prior_rng
 from anatomap.planner.sensing.world import World, build_world
 
@@ -84,7 +81,7 @@ class InformedSearcher(Oracle):
         self, config: EpisodeConfig, world: World, hidden: list[int], *, depth_known: bool
     ) -> None:
         super().__init__(config)
-        depth, _ = cKDTree(world.positions_mm).query(world.query_points_mm)
+        depth, _ = world.vertex_tree.query(world.query_points_mm)
         half = world.lattice.spacing_mm / 2
         self._hidden: list[tuple[slice, NDArray[np.int64], NDArray[np.bool_]]] = []
         self._excluded: list[NDArray[np.bool_]] = []
@@ -93,9 +90,10 @@ class InformedSearcher(Oracle):
             pts = world.tumor_points_mm[sl]
             inside = world.lattice.cell_ids(pts)
             inside = inside[world.query_labels[inside]]
-            r = float(np.linalg.norm(pts - pts.mean(axis=0), axis=1).max())
+            centre = world.lesion_centroids_mm[k]
+            r = float(np.linalg.norm(pts - centre, axis=1).max())
             if depth_known:
-                z, _ = cKDTree(world.positions_mm).query(world.lesion_centroids_mm[k])
+                z, _ = world.vertex_tree.query(centre)
                 band = np.abs(depth - z) <= half
             else:  # the depths pipeline.phantoms draws a lesion of this size at
                 rd = world.lesion_diameters_mm[k] / 2
@@ -141,18 +139,14 @@ class InformedSearcher(Oracle):
 
 
 def _run(ep: Episode) -> tuple[bool, float]:
-    while not ep.done and not ep.target_met():
-        if ep.plan() is None:
-            break
-        ep.advance()
+    while not ep.done:
+        ep.step()
     return ep.target_met(), float(ep.length_mm)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store", required=True, help="scenario store (one directory per scenario)")
-    ap.add_argument("--seed", type=int, default=11, help="the suite's seed (trial starts)")
-    ap.add_argument("--starts", type=int, default=10)
+    add_trial_args(ap, starts=10)
     ap.add_argument(
         "--depth",
         choices=["known", "range"],
@@ -161,34 +155,25 @@ def main() -> int:
         "depths the phantom generator draws a lesion of its size at (r + 2 to 45 - r mm)",
     )
     args = ap.parse_args()
-    dirs = sorted(p for p in Path(args.store).iterdir() if (p / MANIFEST).is_file())
-    if not dirs:
-        print(f"--store {args.store}: no scenario directories", file=sys.stderr)
-        return 2
     cfg = EpisodeConfig().replace(prior={"source": "ct"})
     plain = EpisodeConfig()
     t0 = time.perf_counter()
     rows = []
-    for d in dirs:
-        scn = StoredSource(str(d)).load()
+    for scn, j, seed, start in stored_trials(args.store, args.seed, args.starts):
         world = build_world(scn, plain)
-        for j in range(args.starts):
-            seed, start = trial_start(scn, args.seed, j)
-            shown = ct_prior(world, cfg.prior, prior_rng(seed)).shown
-            if shown.all():
-                continue
-            hidden = [int(k) for k in np.flatnonzero(~shown)]
-            searcher = InformedSearcher(plain, world, hidden, depth_known=args.depth == "known")
-            ep = Episode(world, plain, searcher, start)
-            ep.sense_start()
-            s_reached, s_arc = _run(ep)
-            o_reached, o_arc = _run(open_episode(world, "oracle", plain, start, seed))
-            rows.append((s_reached, s_arc, o_reached, o_arc))
-            print(
-                f"{scn.id} start {j}: informed search {s_arc / 10:.1f} cm"
-                f" ({'reached' if s_reached else 'NOT reached'}), oracle {o_arc / 10:.1f} cm",
-                flush=True,
-            )
+        shown = ct_prior(world, cfg.prior, prior_rng(seed)).shown
+        if shown.all():
+            continue
+        hidden = [int(k) for k in np.flatnonzero(~shown)]
+        searcher = InformedSearcher(plain, world, hidden, depth_known=args.depth == "known")
+        s_reached, s_arc = _run(open_episode(world, searcher, plain, start, seed))
+        o_reached, o_arc = _run(open_episode(world, "oracle", plain, start, seed))
+        rows.append((s_reached, s_arc, o_reached, o_arc))
+        print(
+            f"{scn.id} start {j}: informed search {s_arc / 10:.1f} cm"
+            f" ({'reached' if s_reached else 'NOT reached'}), oracle {o_arc / 10:.1f} cm",
+            flush=True,
+        )
     both = [r for r in rows if r[0] and r[2]]
     s_sum, o_sum = sum(r[1] for r in both), sum(r[3] for r in both)
     summary = {

@@ -27,18 +27,16 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from _trials import add_trial_args, stored_trials
 from numpy.typing import NDArray
 
 from anatomap.planner.config import EpisodeConfig
 from anatomap.planner.episode.loop import Episode, open_episode
-from anatomap.planner.evaluation.sweep import StoredSource, trial_start
 from anatomap.planner.planning.base import PlanContext
 from anatomap.planner.planning.oracle import Oracle
-from anatomap.planner.scenario.store import MANIFEST
-from anatomap.planner.sensing.world import World, build_world
+from anatomap.planner.sensing.world import build_world
 
 
 class LatticeOracle(Oracle):
@@ -60,24 +58,14 @@ class LatticeOracle(Oracle):
 
 def _run(ep: Episode) -> tuple[bool, float, float]:
     while not ep.done:
-        if ep.plan() is None:
-            break
-        ep.advance()
-    res = ep.result(method="lattice-oracle", seed=0)
+        ep.step()
+    res = ep.result(method=ep.planner.name, seed=0)
     return bool(res.reached), float(res.arc_length_mm), float(res.detection_fraction)
-
-
-def _lattice_episode(world: World, config: EpisodeConfig, start: int) -> Episode:
-    ep = Episode(world, config, LatticeOracle(config, world.query_labels), start)
-    ep.sense_start()  # the constructor hands the planner its truth (uses_truth)
-    return ep
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store", required=True, help="scenario store (one directory per scenario)")
-    ap.add_argument("--seed", type=int, default=11, help="the suite's seed (trial starts)")
-    ap.add_argument("--starts", type=int, default=3)
+    add_trial_args(ap, starts=3)
     ap.add_argument(
         "--cell-labels",
         choices=["centre", "any"],
@@ -85,28 +73,22 @@ def main() -> int:
         help="sensor.cell_labels: what a lattice point reads (any: tumor in its cell)",
     )
     args = ap.parse_args()
-    dirs = sorted(p for p in Path(args.store).iterdir() if (p / MANIFEST).is_file())
-    if not dirs:
-        print(f"--store {args.store}: no scenario directories", file=sys.stderr)
-        return 2
     cfg = EpisodeConfig().replace(sensor={"cell_labels": args.cell_labels})
     t0 = time.perf_counter()
     rows = []
-    for d in dirs:
-        scn = StoredSource(str(d)).load()
+    for scn, j, seed, start in stored_trials(args.store, args.seed, args.starts):
         world = build_world(scn, cfg)
-        for j in range(args.starts):
-            seed, start = trial_start(scn, args.seed, j)
-            o_reached, o_arc, _ = _run(open_episode(world, "oracle", cfg, start, seed))
-            l_reached, l_arc, l_det = _run(_lattice_episode(world, cfg, start))
-            rows.append((scn.id, j, o_reached, o_arc, l_reached, l_arc, l_det))
-            print(
-                f"{scn.id} start {j}: oracle {o_arc / 10:.1f} cm"
-                f" ({'reached' if o_reached else 'not reached'}), lattice oracle"
-                f" {l_arc / 10:.1f} cm ({'reached' if l_reached else 'NOT reached'},"
-                f" {100 * l_det:.1f} % of the tumor points)",
-                flush=True,
-            )
+        o_reached, o_arc, _ = _run(open_episode(world, "oracle", cfg, start, seed))
+        lattice = LatticeOracle(cfg, world.query_labels)
+        l_reached, l_arc, l_det = _run(open_episode(world, lattice, cfg, start, seed))
+        rows.append((scn.id, j, o_reached, o_arc, l_reached, l_arc, l_det))
+        print(
+            f"{scn.id} start {j}: oracle {o_arc / 10:.1f} cm"
+            f" ({'reached' if o_reached else 'not reached'}), lattice oracle"
+            f" {l_arc / 10:.1f} cm ({'reached' if l_reached else 'NOT reached'},"
+            f" {100 * l_det:.1f} % of the tumor points)",
+            flush=True,
+        )
     both = [r for r in rows if r[2] and r[4]]
     summary = {
         "trials": len(rows),

@@ -1054,7 +1054,7 @@ class Episode:
 
 
 def open_episode(
-    world: World, method: str, config: EpisodeConfig, start_vertex: int, seed: int
+    world: World, method: str | Planner, config: EpisodeConfig, start_vertex: int, seed: int
 ) -> Episode:
     """A new episode of ``method`` on ``world`` at ``start_vertex``, its first pose sensed.
 
@@ -1063,8 +1063,11 @@ def open_episode(
     start, seed) gives the same episode whichever drives it. ``seed`` is the trial's seed:
     it seeds the sensor's RNG (noisy readings) and the CT prior (``prior.source = ct``,
     fitted into the map here, before the first look), each on a stream of its own.
+    ``method`` is a registered method's name, or a planner built for ``config`` (a
+    script's own, e.g. ``benchmarks/lattice_oracle.py``'s).
     """
-    ep = Episode(world, config, make_planner(method, config), int(start_vertex))
+    planner = make_planner(method, config) if isinstance(method, str) else method
+    ep = Episode(world, config, planner, int(start_vertex))
     ep.sensor_rng = np.random.default_rng([int(seed), _SENSOR_STREAM])
     if config.prior.source == "ct":
         ep.apply_prior(ct_prior(world, config.prior, prior_rng(seed)))
